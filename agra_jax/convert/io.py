@@ -1,0 +1,106 @@
+"""Reading PyTorch state dicts safely: safetensors (file, directory, sharded index) or
+``torch.load(weights_only=True)``. Values come back as numpy arrays (bf16 stays bf16 via ml_dtypes)."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping
+
+import numpy as np
+
+StateDict = dict[str, np.ndarray]
+
+_TORCH_SUFFIXES = (".pt", ".pth", ".bin", ".ckpt")
+
+
+def _torch_to_numpy(tensor) -> np.ndarray:
+    import torch  # optional: only needed for .pt files
+
+    tensor = tensor.detach().cpu()
+    if tensor.dtype == torch.bfloat16:
+        import ml_dtypes
+
+        return tensor.view(torch.int16).numpy().view(ml_dtypes.bfloat16)
+    return tensor.numpy()
+
+
+def _read_safetensors(path: str) -> StateDict:
+    from safetensors.numpy import load_file
+
+    try:
+        return dict(load_file(path))
+    except Exception as err:  # bf16 files: numpy backend cannot always decode, fall back to flax
+        try:
+            from safetensors.flax import load_file as load_flax
+
+            return {k: np.asarray(v) for k, v in load_flax(path).items()}
+        except Exception:
+            raise ValueError(f"could not read safetensors file {path}: {err}") from err
+
+
+def _read_torch(path: str) -> StateDict:
+    try:
+        import torch
+    except ImportError as err:
+        raise ImportError(f"reading {path} needs torch; convert it to safetensors or install torch") from err
+    obj = torch.load(path, map_location="cpu", weights_only=True)
+    for key in ("state_dict", "model", "module", "ema"):
+        if isinstance(obj, Mapping) and key in obj and isinstance(obj[key], Mapping):
+            obj = obj[key]
+            break
+    if not isinstance(obj, Mapping):
+        raise ValueError(f"{path}: expected a state dict (mapping of name -> tensor), got {type(obj).__name__}")
+    out: StateDict = {}
+    for name, value in obj.items():
+        if hasattr(value, "detach"):
+            out[name] = _torch_to_numpy(value)
+        # non-tensor entries (TE `_extra_state` blobs, counters) are dropped by the key maps' ignore list
+    return out
+
+
+def read_state_dict(path: str, weights_name: str | None = None) -> StateDict:
+    """Read every tensor under ``path``.
+
+    ``path`` may be a ``.safetensors`` file, a torch file (``.pt/.pth/.bin``, loaded with
+    ``weights_only=True``), or a directory holding safetensors shards (with or without a
+    ``*.safetensors.index.json``). ``weights_name`` restricts a directory to one file stem.
+    """
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"weights not found: {path}")
+    if os.path.isdir(path):
+        files = sorted(f for f in os.listdir(path) if f.endswith(".safetensors"))
+        if weights_name is not None:
+            files = [f for f in files if f.startswith(weights_name)]
+        index = [f for f in os.listdir(path) if f.endswith(".safetensors.index.json")]
+        if index:
+            with open(os.path.join(path, index[0])) as fh:
+                files = sorted(set(json.load(fh)["weight_map"].values()))
+        if not files:
+            torch_files = sorted(f for f in os.listdir(path) if f.endswith(_TORCH_SUFFIXES))
+            if len(torch_files) == 1:
+                return _read_torch(os.path.join(path, torch_files[0]))
+            raise FileNotFoundError(f"no safetensors weights in directory {path}")
+        out: StateDict = {}
+        for name in files:
+            shard = _read_safetensors(os.path.join(path, name))
+            clash = set(shard) & set(out)
+            if clash:
+                raise ValueError(f"{path}: key {sorted(clash)[0]!r} appears in more than one shard")
+            out.update(shard)
+        return out
+    if path.endswith(".safetensors"):
+        return _read_safetensors(path)
+    if path.endswith(_TORCH_SUFFIXES):
+        return _read_torch(path)
+    raise ValueError(f"{path}: unknown weights format (expected .safetensors, .pt/.pth/.bin or a directory)")
+
+
+def read_config(path: str) -> dict:
+    """``config.json`` beside or inside ``path`` ({} when absent)."""
+    directory = path if os.path.isdir(path) else os.path.dirname(path)
+    candidate = os.path.join(directory, "config.json")
+    if os.path.exists(candidate):
+        with open(candidate) as fh:
+            return json.load(fh)
+    return {}

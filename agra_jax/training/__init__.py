@@ -1,0 +1,1 @@
+"""Distributed training: mesh, sharding rules, optimizer, train state, step, checkpoints, metrics."""

@@ -1,0 +1,77 @@
+"""Device mesh construction and logical-axis sharding rules.
+
+Mesh axes are ``("data", "fsdp", "tensor", "context")``. Modules name their parameter and
+activation axes logically (``embed``, ``heads``, ``activation_batch``...); the rules below map
+them to mesh axes. ``None`` means replicated.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax
+import numpy as np
+from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
+
+MESH_AXES = ("data", "fsdp", "tensor", "context")
+
+# Logical axis -> mesh axis (or tuple of mesh axes). FSDP shards the model dimension of every
+# matrix; tensor parallelism shards heads / MLP / modulation outputs; batch spans data x fsdp.
+DEFAULT_RULES: tuple[tuple[str, str | tuple[str, ...] | None], ...] = (
+    ("activation_batch", ("data", "fsdp")),
+    ("activation_length", "context"),
+    ("activation_embed", None),
+    ("activation_heads", "tensor"),
+    ("layers", None),
+    ("embed", "fsdp"),
+    ("embed_out", "tensor"),
+    ("heads", "tensor"),
+    ("head_dim", None),
+    ("mlp", "tensor"),
+    ("modulation", "tensor"),
+    ("adaln", None),
+    ("text_in", "fsdp"),
+    ("text_embed", None),
+    ("patch_in", None),
+    ("patch_out", None),
+    ("norm", None),
+)
+
+
+def mesh_shape(sizes: Sequence[int], n_devices: int) -> tuple[int, ...]:
+    """Resolve one ``-1`` in ``sizes`` (data, fsdp, tensor, context) so the product is ``n_devices``."""
+    sizes = list(sizes)
+    if len(sizes) != len(MESH_AXES):
+        raise ValueError(f"mesh sizes must give {MESH_AXES}, got {sizes}")
+    if sizes.count(-1) > 1:
+        raise ValueError(f"mesh sizes {sizes}: at most one -1")
+    known = int(np.prod([s for s in sizes if s != -1]))
+    if -1 in sizes:
+        if n_devices % known:
+            raise ValueError(f"mesh sizes {sizes} do not divide {n_devices} devices")
+        sizes[sizes.index(-1)] = n_devices // known
+    if int(np.prod(sizes)) != n_devices:
+        raise ValueError(f"mesh sizes {sizes} multiply to {int(np.prod(sizes))}, but there are {n_devices} devices")
+    return tuple(sizes)
+
+
+def make_mesh(sizes: Sequence[int] = (-1, 1, 1, 1), devices: Sequence[jax.Device] | None = None) -> Mesh:
+    devices = list(jax.devices() if devices is None else devices)
+    shape = mesh_shape(sizes, len(devices))
+    return jax.make_mesh(shape, MESH_AXES, axis_types=(AxisType.Auto,) * len(MESH_AXES), devices=devices)
+
+
+def logical_shardings(abstract_tree, mesh: Mesh, rules=DEFAULT_RULES):
+    """NamedShardings for a (boxed, from ``eval_shape(init)``) tree of ``nn.Partitioned`` leaves."""
+    specs = nn.get_partition_spec(abstract_tree)
+    return nn.logical_to_mesh_sharding(specs, mesh, rules)
+
+
+def unbox(tree):
+    """Strip ``nn.Partitioned`` boxes, keeping the arrays."""
+    return nn.meta.unbox(tree)
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, PartitionSpec())

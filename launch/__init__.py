@@ -1,0 +1,1 @@
+"""Launch helpers (multi-host scripts)."""
