@@ -1,0 +1,118 @@
+"""Metric writers (JSONL, TensorBoard, console) and MFU bookkeeping.
+
+``WORKDIR/metrics.jsonl`` holds one JSON object per logged step with at least ``step``, ``loss``,
+``loss_video``, ``loss_action``, ``loss_agra`` (null when AGRA is off), ``lr``, ``step_time_s``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from collections.abc import Mapping
+
+import jax
+import numpy as np
+
+# Dense bf16 peak TFLOP/s per device, by substring of ``device.device_kind`` (lower-case).
+PEAK_TFLOPS = {
+    "h200": 989.0,
+    "h100": 989.0,
+    "gh200": 989.0,
+    "b200": 2250.0,
+    "a100": 312.0,
+    "l40s": 362.0,
+    "tpu v6": 918.0,
+    "tpu v5p": 459.0,
+    "tpu v5 lite": 197.0,
+    "tpu v5e": 197.0,
+    "tpu v4": 275.0,
+}
+
+
+def peak_tflops_per_device(override: float = 0.0) -> float | None:
+    """Peak dense bf16 TFLOP/s of this device kind (``override`` > 0 wins); None when unknown (CPU)."""
+    if override > 0:
+        return override
+    kind = jax.devices()[0].device_kind.lower()
+    for key, value in PEAK_TFLOPS.items():
+        if key in kind:
+            return value
+    return None
+
+
+def peak_memory_gb() -> float | None:
+    stats = jax.local_devices()[0].memory_stats() or {}
+    peak = stats.get("peak_bytes_in_use")
+    return None if peak is None else peak / 1e9
+
+
+class MetricWriter:
+    """Writes logged steps to ``metrics.jsonl`` and TensorBoard (process 0 only)."""
+
+    def __init__(self, workdir: str, *, tensorboard: bool = True, enabled: bool | None = None):
+        self.enabled = jax.process_index() == 0 if enabled is None else enabled
+        self.path = os.path.join(workdir, "metrics.jsonl")
+        self._tb = None
+        if self.enabled:
+            os.makedirs(workdir, exist_ok=True)
+            if tensorboard:
+                from tensorboardX import SummaryWriter
+
+                self._tb = SummaryWriter(os.path.join(workdir, "tensorboard"))
+
+    def write(self, step: int, scalars: Mapping[str, float | None]) -> None:
+        if not self.enabled:
+            return
+        record = {"step": int(step)}
+        for key, value in scalars.items():
+            record[key] = None if value is None else float(value)
+        with open(self.path, "a") as fh:
+            fh.write(json.dumps(record) + "\n")
+        if self._tb is not None:
+            for key, value in record.items():
+                if key != "step" and value is not None and np.isfinite(value):
+                    self._tb.add_scalar(key, value, step)
+            self._tb.flush()
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+
+
+class Progress:
+    """A one-line console progress bar with the latest loss and throughput."""
+
+    def __init__(self, total: int, start: int = 0, enabled: bool | None = None):
+        self.total, self.start = total, start
+        self.enabled = jax.process_index() == 0 if enabled is None else enabled
+        self.t0 = time.time()
+
+    def update(self, step: int, text: str) -> None:
+        if not self.enabled:
+            return
+        done = step - self.start
+        frac = step / max(self.total, 1)
+        rate = done / max(time.time() - self.t0, 1e-9)
+        eta = (self.total - step) / max(rate, 1e-9)
+        bar = "#" * int(30 * frac)
+        sys.stdout.write(f"\r[{bar:<30}] {step}/{self.total} {text} eta {eta:6.0f}s")
+        sys.stdout.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            sys.stdout.write("\n")
+            sys.stdout.flush()
+
+
+def throughput(
+    step_time_s: float, global_batch: int, flops_per_step: float, n_devices: int, peak_tflops: float | None
+) -> dict[str, float | None]:
+    tflops_per_device = flops_per_step / max(step_time_s, 1e-12) / n_devices / 1e12
+    return {
+        "samples_per_s": global_batch / max(step_time_s, 1e-12),
+        "tflop_per_step": flops_per_step / 1e12,
+        "tflops_per_device": tflops_per_device,
+        "mfu": None if not peak_tflops else tflops_per_device / peak_tflops,
+    }
