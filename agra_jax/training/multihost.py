@@ -1,0 +1,53 @@
+"""Multi-process start-up: ``jax.distributed.initialize`` explicit (flags/env) or auto-detected.
+
+Explicit: ``--coordinator=HOST:PORT --num_processes=N --process_id=I`` or the environment variables
+``AGRA_COORDINATOR``, ``AGRA_NUM_PROCESSES``, ``AGRA_PROCESS_ID``. Otherwise JAX's cluster
+auto-detection covers SLURM (``SLURM_NTASKS`` > 1), Open MPI, Kubernetes/JobSet and Cloud TPU
+multi-host slices. A single process with none of these runs without initialising.
+On CPU the cross-process collectives use gloo.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+
+_CLUSTER_ENV = ("SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE", "JOBSET_NAME", "TPU_WORKER_HOSTNAMES", "MEGASCALE_COORDINATOR_ADDRESS")
+
+
+def _env_int(name: str) -> int | None:
+    value = os.environ.get(name)
+    return None if value in (None, "") else int(value)
+
+
+def initialize(coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None) -> bool:
+    """Initialise the distributed runtime when this is a multi-process job; returns whether it did."""
+    coordinator = coordinator or os.environ.get("AGRA_COORDINATOR") or None
+    num_processes = num_processes if num_processes is not None else _env_int("AGRA_NUM_PROCESSES")
+    process_id = process_id if process_id is not None else _env_int("AGRA_PROCESS_ID")
+    if os.environ.get("JAX_PLATFORMS", "") == "cpu" or not _has_accelerator_env():
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    if coordinator:
+        if num_processes is None or process_id is None:
+            raise ValueError("--coordinator needs --num_processes and --process_id (or AGRA_NUM_PROCESSES/AGRA_PROCESS_ID)")
+        if num_processes > 1:
+            jax.distributed.initialize(coordinator, num_processes=num_processes, process_id=process_id)
+            return True
+        return False
+    if _in_cluster():
+        jax.distributed.initialize()
+        return True
+    return False
+
+
+def _in_cluster() -> bool:
+    if (_env_int("SLURM_NTASKS") or 1) > 1:
+        return True
+    if (_env_int("OMPI_COMM_WORLD_SIZE") or 1) > 1:
+        return True
+    return any(os.environ.get(k) for k in _CLUSTER_ENV[2:])
+
+
+def _has_accelerator_env() -> bool:
+    return bool(os.environ.get("CUDA_VISIBLE_DEVICES") or os.environ.get("TPU_WORKER_HOSTNAMES"))

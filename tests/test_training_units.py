@@ -1,0 +1,136 @@
+"""Training building blocks: optimizer groups, non-finite guard, checkpoints across meshes, FLOPs."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import pytest
+
+from agra_jax.training.optim import make_optimizer, param_labels, trainable_groups
+from agra_jax.training.step import TrainState, init_train_state, make_train_step
+
+
+def _optim_cfg(**kw):
+    base = dict(video_lr=1e-2, action_lr=1e-1, warmup_fraction=0.05, final_lr_fraction=0.0, weight_decay_video=0.0,
+                weight_decay_action=0.0, b1=0.9, b2=0.999, eps=1e-8, clip_norm=1.0)
+    base.update(kw)
+    return ml_collections.ConfigDict(base)
+
+
+def _params():
+    g = np.random.default_rng(0)
+    return {
+        "video_dit": {"w": jnp.asarray(g.standard_normal((3, 4)), jnp.float32)},
+        "action_dit": {"w": jnp.asarray(g.standard_normal((4, 2)), jnp.float32)},
+        "bridge": {"b": jnp.zeros((2,), jnp.float32)},
+    }
+
+
+def _loss(params, frozen, batch, rng):
+    h = batch["x"] @ params["video_dit"]["w"] @ params["action_dit"]["w"] + params["bridge"]["b"]
+    loss = jnp.mean((h - batch["y"]) ** 2)
+    return loss, {"loss_action": loss}
+
+
+def _batch(seed=1, nan=False):
+    g = np.random.default_rng(seed)
+    x = g.standard_normal((5, 3)).astype(np.float32)
+    if nan:
+        x[0, 0] = np.nan
+    return {"x": jnp.asarray(x), "y": jnp.asarray(g.standard_normal((5, 2)), jnp.float32)}
+
+
+def test_stage_groups():
+    assert trainable_groups("video_only") == {"video": True, "action": False}
+    assert trainable_groups("joint") == {"video": True, "action": True}
+    assert trainable_groups("joint", freeze_backbone=True) == {"video": False, "action": True}
+    assert trainable_groups("head_finetune") == {"video": False, "action": True}
+    with pytest.raises(ValueError, match="train.stage"):
+        trainable_groups("pretrain")
+
+
+def test_frozen_group_has_no_state_and_never_moves():
+    params = _params()
+    labels = param_labels(params, "head_finetune")
+    tx, schedules = make_optimizer(_optim_cfg(), 100, labels)
+    state = init_train_state(params, tx, jax.random.PRNGKey(0), ema=False)
+    state_leaves = jax.tree_util.tree_leaves(state.opt_state)
+    n_trainable = sum(x.size for k in ("action_dit", "bridge") for x in jax.tree_util.tree_leaves(params[k]))
+    # Adam: mu and nu for trainable params only (+ scalar counts)
+    assert sum(x.size for x in state_leaves if x.ndim > 0) == 2 * n_trainable
+    step = jax.jit(make_train_step(_loss, tx, labels, schedules))
+    for i in range(5):
+        state, metrics = step(state, None, _batch(i))
+    np.testing.assert_array_equal(state.params["video_dit"]["w"], params["video_dit"]["w"])
+    assert not np.allclose(state.params["action_dit"]["w"], params["action_dit"]["w"])
+    assert "lr_action" in metrics and "lr_video" not in metrics
+
+
+def test_nonfinite_guard_skips_exactly_one_update():
+    params = _params()
+    labels = param_labels(params, "joint")
+    tx, schedules = make_optimizer(_optim_cfg(), 100, labels)
+    state = init_train_state(params, tx, jax.random.PRNGKey(0), ema=True)
+    step = jax.jit(make_train_step(_loss, tx, labels, schedules, ema_decay=0.9))
+    state, _ = step(state, None, _batch(1))
+    before = state
+    state, metrics = step(state, None, _batch(2, nan=True))
+    assert int(metrics["update_skipped"]) == 1
+    assert int(state.nonfinite_streak) == 1 and int(state.nonfinite_total) == 1
+    for a, b in zip(jax.tree_util.tree_leaves((state.params, state.opt_state, state.ema_params)),
+                    jax.tree_util.tree_leaves((before.params, before.opt_state, before.ema_params)), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert int(state.step) == int(before.step) + 1
+    state, metrics = step(state, None, _batch(3))
+    assert int(metrics["update_skipped"]) == 0 and int(state.nonfinite_streak) == 0
+    assert int(state.nonfinite_total) == 1
+
+
+def test_checkpoint_restores_onto_another_mesh(tmp_path):
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    from agra_jax.training.checkpoints import Checkpointer, restore_params
+    from agra_jax.training.mesh import make_mesh
+
+    params = {"video_dit": {"w": jnp.arange(64.0).reshape(8, 8)}}
+    labels = param_labels(params, "video_only")
+    tx, _ = make_optimizer(_optim_cfg(), 10, labels)
+    mesh_a = make_mesh((2, 4, 1, 1))
+    sh_a = NamedSharding(mesh_a, PartitionSpec("fsdp", None))
+    state = init_train_state(jax.device_put(params, sh_a), tx, jax.random.PRNGKey(3), ema=False)
+    ckpt = Checkpointer(str(tmp_path / "checkpoints"), keep_last=2)
+    ckpt.save(7, state, params=state.params, config={"train": {"seed": 1}}, stats={"action": {"mean": [0.5]}})
+    ckpt.wait()
+    mesh_b = make_mesh((1, 8, 1, 1))
+    sh_b = NamedSharding(mesh_b, PartitionSpec(None, "fsdp"))
+    abstract = jax.tree_util.tree_map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh_b if x.ndim == 2 else NamedSharding(mesh_b, PartitionSpec())),
+        state,
+    )
+    restored, config = Checkpointer(str(tmp_path / "checkpoints")).restore(None, abstract)
+    assert isinstance(restored, TrainState)
+    assert restored.params["video_dit"]["w"].sharding.spec == PartitionSpec(None, "fsdp")
+    np.testing.assert_array_equal(restored.params["video_dit"]["w"], params["video_dit"]["w"])
+    assert config == {"train": {"seed": 1}}
+    p, c, s = restore_params(str(tmp_path / "checkpoints" / "7"))
+    np.testing.assert_array_equal(p["video_dit"]["w"], params["video_dit"]["w"])
+    assert s == {"action": {"mean": [0.5]}}
+
+
+def test_video_dit_flops_match_xla_cost_analysis():
+    from agra_jax.models.video_dit import init_video_dit
+    from agra_jax.models.video_dit_config import video_dit_config
+    from agra_jax.training.flops import video_dit_forward
+    from agra_jax.training.mesh import unbox
+
+    # XLA counts a scanned loop body once, so compare on one layer.
+    cfg = video_dit_config("tiny", num_heads=4, head_dim=24, num_layers=1)
+    model, variables = init_video_dit(cfg, jax.random.PRNGKey(0))
+    variables = unbox(variables)
+    args = (jnp.zeros((1, 3, 12, 20, 16)), jnp.zeros((1,)), jnp.zeros((1, 7, cfg.text_in_dim)))
+    xla = jax.jit(model.apply).lower(variables, *args).compile().cost_analysis()
+    xla = xla[0] if isinstance(xla, list) else xla
+    analytic = video_dit_forward(cfg, (3, 12, 20), 7)
+    assert 0.85 < analytic / xla["flops"] < 1.15, (analytic, xla["flops"])
