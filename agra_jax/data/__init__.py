@@ -1,0 +1,1 @@
+"""Data: dataset sources, windows, normalisation, text embeddings and the grain pipeline."""

@@ -1,0 +1,206 @@
+"""The grain training pipeline: a weighted mixture of sources -> shuffled, per-process-sharded, resumable batches.
+
+Batch contract (numpy, per process; the training step and the model rely on it)::
+
+    video          uint8   [B, T, H, W, 3]  T = num_frames (17); frame 0 is the current frame
+    state          float32 [B, Ds]          normalised, zero-padded to the max state dim
+    state_mask     float32 [B, Ds]          1 on the source's real state dims
+    actions        float32 [B, K, Da]       normalised, padded to the max action dim
+    action_mask    float32 [B, K, Da]       0 on padded dims and on steps past the episode end
+    embodiment_id  int32   [B]
+    instruction_id int32   [B]              row of the text table (``text.load_text_table``)
+    episode_index  int32   [B]              the dataset's episode index
+    frame_index    int32   [B]              window start frame t
+
+Text hand-off: samples carry only ``instruction_id``. The Cosmos-Reason1 embeddings of the (few, unique)
+instructions are computed once offline (``python -m agra_jax.data.embed_text``) and loaded as one
+device-resident table ``[num_instructions, 512, 100352]`` (bf16: ~100 MB per instruction); the jitted step
+gathers ``table[instruction_id]`` on device, so no embedding crosses host->device per sample.
+
+Sharding and order: each source's windows are permuted with ``seed`` and process ``i`` of ``n`` keeps
+``perm[i::n]`` (disjoint shards whose union is the epoch); each shard is reshuffled every epoch
+(``MapDataset.shuffle`` before ``repeat``), the sources are mixed by weight (``MapDataset.mix``), decoded
+lazily in ``map`` and batched. Everything is a function of the seed, so the iterator state is a counter:
+``it.get_state()``/``it.set_state()``, or orbax via ``grain.checkpoint.CheckpointSave(it)`` /
+``CheckpointRestore(it)`` (see ``save_iterator_state``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+
+import grain
+import numpy as np
+
+from agra_jax.data.config import DataConfig, DataConfigError, DataError, SourceConfig
+from agra_jax.data.normalize import Normalizer, load_stats
+from agra_jax.data.sources.base import Source
+from agra_jax.data.windows import WindowSpec, augment, make_window, window_index
+
+log = logging.getLogger(__name__)
+
+
+def open_source(cfg: SourceConfig) -> Source:
+    """Dispatch on ``cfg.format`` to the reader."""
+    if cfg.format == "lerobot":
+        from agra_jax.data.sources.lerobot import LeRobotSource
+
+        return LeRobotSource(cfg)
+    if cfg.format == "egodex":
+        from agra_jax.data.sources.egodex import EgoDexSource
+
+        return EgoDexSource(cfg)
+    if cfg.format == "rlds":
+        from agra_jax.data.sources.rlds import RLDSSource
+
+        return RLDSSource(cfg)
+    raise DataConfigError(f"SourceConfig.format: unknown {cfg.format!r}")
+
+
+def good_episodes(source: Source, cfg: DataConfig) -> list[int]:
+    """All episode positions, or (``skip_bad_episodes``) those that pass ``Source.check``, logging each skip."""
+    positions = list(range(source.num_episodes))
+    if not cfg.skip_bad_episodes:
+        return positions
+    good, skipped = [], 0
+    for pos in positions:
+        try:
+            source.check(pos, videos=cfg.check_videos)
+            good.append(pos)
+        except DataError as err:
+            skipped += 1
+            log.warning("skipping bad episode: %s", err)
+    log.warning("source %s: skipped %d of %d episodes", source.name, skipped, len(positions))
+    if not good:
+        raise DataError(f"source {source.name}: every episode is bad")
+    return good
+
+
+@dataclasses.dataclass
+class Mixture:
+    """The opened sources with everything a window needs; built once per process."""
+
+    config: DataConfig
+    sources: list[Source]
+    positions: list[list[int]]
+    normalizers: list[Normalizer]
+    vocab: list[str]
+    spec: WindowSpec
+
+    @property
+    def instruction_ids(self) -> dict[str, int]:
+        return {s: i for i, s in enumerate(self.vocab)}
+
+
+def open_mixture(data_config, *, require_stats: bool = True) -> Mixture:
+    """Open every source; check dims; load stats (``require_stats=False`` only for the stats command)."""
+    cfg = DataConfig.from_any(data_config)
+    sources = [open_source(s) for s in cfg.sources]
+    positions = [good_episodes(src, cfg) for src in sources]
+    ds = max(src.state_dim for src in sources) if cfg.max_state_dim == 0 else cfg.max_state_dim
+    da = max(src.action_dim for src in sources) if cfg.max_action_dim == 0 else cfg.max_action_dim
+    for src in sources:
+        if src.state_dim > ds or src.action_dim > da:
+            raise DataConfigError(
+                f"DataConfig.max_state_dim/max_action_dim ({ds}/{da}) smaller than source {src.name}'s "
+                f"{src.state_dim}/{src.action_dim}"
+            )
+    stats = load_stats(cfg.stats_path) if cfg.stats_path else {}
+    normalizers = []
+    for i, src in enumerate(sources):
+        modes = cfg.norm_modes(i) if require_stats else {}
+        where = f"source {src.name} (stats file {cfg.stats_path or '<none: set data.stats_path>'})"
+        dims = {"state": src.state_dim, "action": src.action_dim}
+        normalizers.append(Normalizer(stats.get(src.name), modes, dims, src.key_slices, where))
+    vocab = sorted(set().union(*(src.instructions() for src in sources)))
+    spec = WindowSpec(
+        cfg.num_frames, cfg.frame_stride, cfg.action_horizon, tuple(cfg.image_size), cfg.resize_mode, ds, da
+    )
+    return Mixture(cfg, sources, positions, normalizers, vocab, spec)
+
+
+def instruction_vocab(data_config) -> list[str]:
+    """Sorted unique instructions of the mixture: ``instruction_id`` indexes this list."""
+    return open_mixture(data_config, require_stats=False).vocab
+
+
+class _MakeWindow(grain.transforms.RandomMap):
+    """``(episode position, frame)`` -> sample dict; optional augmentation from grain's per-element rng."""
+
+    def __init__(self, mix: Mixture, i: int):
+        self.source, self.normalizer, self.spec = mix.sources[i], mix.normalizers[i], mix.spec
+        self.embodiment_id, self.ids = mix.config.embodiment_id(i), mix.instruction_ids
+        self.aug = (mix.config.crop_scale, mix.config.color_jitter) if mix.config.augment else None
+
+    def random_map(self, row, rng: np.random.Generator):
+        pos, t = int(row[0]), int(row[1])
+        sample = make_window(self.source, self.normalizer, self.spec, pos, t, self.embodiment_id, self.ids)
+        if self.aug is not None:
+            sample["video"] = augment(sample["video"], rng, *self.aug)
+        return sample
+
+
+def shard_windows(windows: np.ndarray, *, seed: int, process_index: int, process_count: int) -> np.ndarray:
+    """This process's disjoint share of a seeded permutation of the windows."""
+    if not 0 <= process_index < process_count:
+        raise DataConfigError(f"process_index {process_index} not in [0, {process_count})")
+    perm = np.random.default_rng(seed).permutation(len(windows))
+    return windows[perm[process_index::process_count]]
+
+
+def source_datasets(mix: Mixture, *, seed: int, process_index: int, process_count: int) -> list[grain.MapDataset]:
+    """Per source: the process's shard, reshuffled each epoch, repeated forever, decoded lazily."""
+    out = []
+    for i, src in enumerate(mix.sources):
+        shard = shard_windows(
+            window_index(src, mix.positions[i]), seed=seed + i, process_index=process_index, process_count=process_count
+        )
+        if len(shard) == 0:
+            raise DataError(f"source {src.name}: no windows for process {process_index} of {process_count}")
+        ds = grain.MapDataset.source(shard).shuffle(seed=seed + 1000 + i).repeat(None)
+        out.append(ds.random_map(_MakeWindow(mix, i), seed=seed + 2000 + i))
+    return out
+
+
+def make_train_iterator(
+    data_config, *, batch_size_per_process: int, process_index: int, process_count: int, seed: int
+) -> grain.DatasetIterator:
+    """An endless, resumable grain iterator of batches in the contract above (numpy)."""
+    mix = open_mixture(data_config)
+    cfg = mix.config
+    datasets = source_datasets(mix, seed=seed, process_index=process_index, process_count=process_count)
+    weights = [s.weight for s in cfg.sources]
+    ds = datasets[0] if len(datasets) == 1 else grain.MapDataset.mix(datasets, weights=weights)
+    it_ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=cfg.read_threads, prefetch_buffer_size=cfg.prefetch))
+    it_ds = it_ds.batch(batch_size_per_process, drop_remainder=True)
+    if cfg.num_workers > 0:
+        it_ds = it_ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=cfg.num_workers))
+    return iter(it_ds)
+
+
+def iterator_state_json(it: grain.DatasetIterator) -> str:
+    """The iterator position as JSON (tiny); ``restore_iterator_state`` inverts it."""
+    return json.dumps(it.get_state())
+
+
+def restore_iterator_state(it: grain.DatasetIterator, state: str) -> None:
+    it.set_state(json.loads(state))
+
+
+def save_iterator_state(checkpoint_dir: str, step: int, it: grain.DatasetIterator) -> None:
+    """Orbax: one ``CheckpointManager`` item ``data_iter`` through grain's handler (the training issue
+    adds the same ``grain.checkpoint.CheckpointSave(it)`` to its ``args.Composite``)."""
+    import orbax.checkpoint as ocp
+
+    with ocp.CheckpointManager(checkpoint_dir, item_names=("data_iter",)) as mngr:
+        mngr.save(step, args=ocp.args.Composite(data_iter=grain.checkpoint.CheckpointSave(it)))
+        mngr.wait_until_finished()
+
+
+def load_iterator_state(checkpoint_dir: str, step: int, it: grain.DatasetIterator) -> None:
+    import orbax.checkpoint as ocp
+
+    with ocp.CheckpointManager(checkpoint_dir, item_names=("data_iter",)) as mngr:
+        mngr.restore(step, args=ocp.args.Composite(data_iter=grain.checkpoint.CheckpointRestore(it)))

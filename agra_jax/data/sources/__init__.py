@@ -1,0 +1,1 @@
+"""Dataset readers behind one random-access episode interface (``base.Source``)."""
