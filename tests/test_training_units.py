@@ -13,8 +13,18 @@ from agra_jax.training.step import TrainState, init_train_state, make_train_step
 
 
 def _optim_cfg(**kw):
-    base = dict(video_lr=1e-2, action_lr=1e-1, warmup_fraction=0.05, final_lr_fraction=0.0, weight_decay_video=0.0,
-                weight_decay_action=0.0, b1=0.9, b2=0.999, eps=1e-8, clip_norm=1.0)
+    base = dict(
+        video_lr=1e-2,
+        action_lr=1e-1,
+        warmup_fraction=0.05,
+        final_lr_fraction=0.0,
+        weight_decay_video=0.0,
+        weight_decay_action=0.0,
+        b1=0.9,
+        b2=0.999,
+        eps=1e-8,
+        clip_norm=1.0,
+    )
     base.update(kw)
     return ml_collections.ConfigDict(base)
 
@@ -79,8 +89,11 @@ def test_nonfinite_guard_skips_exactly_one_update():
     state, metrics = step(state, None, _batch(2, nan=True))
     assert int(metrics["update_skipped"]) == 1
     assert int(state.nonfinite_streak) == 1 and int(state.nonfinite_total) == 1
-    for a, b in zip(jax.tree_util.tree_leaves((state.params, state.opt_state, state.ema_params)),
-                    jax.tree_util.tree_leaves((before.params, before.opt_state, before.ema_params)), strict=True):
+    for a, b in zip(
+        jax.tree_util.tree_leaves((state.params, state.opt_state, state.ema_params)),
+        jax.tree_util.tree_leaves((before.params, before.opt_state, before.ema_params)),
+        strict=True,
+    ):
         np.testing.assert_array_equal(a, b)
     assert int(state.step) == int(before.step) + 1
     state, metrics = step(state, None, _batch(3))
@@ -106,7 +119,9 @@ def test_checkpoint_restores_onto_another_mesh(tmp_path):
     mesh_b = make_mesh((1, 8, 1, 1))
     sh_b = NamedSharding(mesh_b, PartitionSpec(None, "fsdp"))
     abstract = jax.tree_util.tree_map(
-        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh_b if x.ndim == 2 else NamedSharding(mesh_b, PartitionSpec())),
+        lambda x: jax.ShapeDtypeStruct(
+            x.shape, x.dtype, sharding=sh_b if x.ndim == 2 else NamedSharding(mesh_b, PartitionSpec())
+        ),
         state,
     )
     restored, config = Checkpointer(str(tmp_path / "checkpoints")).restore(None, abstract)

@@ -266,3 +266,29 @@ def test_bf16_compute_keeps_fp32_islands():
     assert rel_err(out_bf16, out_f32) < 5e-2
     grads = jax.grad(lambda v: jnp.sum(model.apply(v, *args) ** 2))(variables)
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(grads))
+
+
+@pytest.mark.parametrize("video_format", ["diffusers", "nvidia"])
+def test_export_round_trip_is_bit_identical(reference, tmp_path, video_format):
+    from agra_jax.convert.export import export_video_dit
+
+    _, spec, model, path = reference
+    module, variables = load_torch("cosmos", path, qk_norm_eps=1e-5)
+    export_video_dit(variables["params"], module.cfg, str(tmp_path), video_format=video_format)
+    if video_format == "diffusers":
+        back = diffusers.CosmosTransformer3DModel.from_pretrained(str(tmp_path))  # strict: no missing keys
+        for key, value in model.state_dict().items():
+            assert torch.equal(back.state_dict()[key], value), key
+    module2, variables2 = load_torch("cosmos", str(tmp_path), qk_norm_eps=1e-5)
+    for a, b in zip(jax.tree_util.tree_leaves(variables2), jax.tree_util.tree_leaves(variables), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_bf16_export_loads(reference, tmp_path):
+    from agra_jax.convert.export import export_video_dit
+
+    _, spec, model, path = reference
+    module, variables = load_torch("cosmos", path)
+    export_video_dit(variables["params"], module.cfg, str(tmp_path), dtype="bfloat16")
+    back = diffusers.CosmosTransformer3DModel.from_pretrained(str(tmp_path), torch_dtype=torch.bfloat16)
+    assert next(back.parameters()).dtype == torch.bfloat16

@@ -64,13 +64,13 @@ def read_state_dict(path: str, weights_name: str | None = None) -> StateDict:
 
     ``path`` may be a ``.safetensors`` file, a torch file (``.pt/.pth/.bin``, loaded with
     ``weights_only=True``), or a directory holding safetensors shards (with or without a
-    ``*.safetensors.index.json``). ``weights_name`` restricts a directory to one file stem.
+    ``*.safetensors.index.json``). ``weights_name`` restricts a directory to the files of one stem when it has any.
     """
     if not os.path.exists(path):
         raise FileNotFoundError(f"weights not found: {path}")
     if os.path.isdir(path):
         files = sorted(f for f in os.listdir(path) if f.endswith(".safetensors"))
-        if weights_name is not None:
+        if weights_name is not None and any(f.startswith(weights_name) for f in files):
             files = [f for f in files if f.startswith(weights_name)]
         index = [f for f in os.listdir(path) if f.endswith(".safetensors.index.json")]
         if index:

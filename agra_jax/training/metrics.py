@@ -62,6 +62,15 @@ class MetricWriter:
 
                 self._tb = SummaryWriter(os.path.join(workdir, "tensorboard"))
 
+    def truncate_after(self, step: int) -> None:
+        """Drop records past ``step`` (written by a run that died before checkpointing them)."""
+        if not self.enabled or not os.path.exists(self.path):
+            return
+        with open(self.path) as fh:
+            keep = [line for line in fh if line.strip() and json.loads(line)["step"] <= step]
+        with open(self.path, "w") as fh:
+            fh.writelines(keep)
+
     def write(self, step: int, scalars: Mapping[str, float | None]) -> None:
         if not self.enabled:
             return

@@ -13,7 +13,13 @@ import os
 
 import jax
 
-_CLUSTER_ENV = ("SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE", "JOBSET_NAME", "TPU_WORKER_HOSTNAMES", "MEGASCALE_COORDINATOR_ADDRESS")
+_CLUSTER_ENV = (
+    "SLURM_NTASKS",
+    "OMPI_COMM_WORLD_SIZE",
+    "JOBSET_NAME",
+    "TPU_WORKER_HOSTNAMES",
+    "MEGASCALE_COORDINATOR_ADDRESS",
+)
 
 
 def _env_int(name: str) -> int | None:
@@ -30,7 +36,9 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
     if coordinator:
         if num_processes is None or process_id is None:
-            raise ValueError("--coordinator needs --num_processes and --process_id (or AGRA_NUM_PROCESSES/AGRA_PROCESS_ID)")
+            raise ValueError(
+                "--coordinator needs --num_processes and --process_id (or AGRA_NUM_PROCESSES/AGRA_PROCESS_ID)"
+            )
         if num_processes > 1:
             jax.distributed.initialize(coordinator, num_processes=num_processes, process_id=process_id)
             return True

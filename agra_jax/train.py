@@ -1,0 +1,63 @@
+"""Training entry point.
+
+    python -m agra_jax.train --config=configs/<name>.py[:variant=...] --workdir=DIR [--config.a.b=value ...]
+
+The resolved config is printed and saved to ``WORKDIR/config.json``. Rerunning the same command on
+a workdir resumes from its latest complete checkpoint. Multi-process: see ``agra_jax.training.multihost``
+and ``launch/``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import sys
+
+from absl import app, flags
+from ml_collections import config_flags
+
+_CONFIG = config_flags.DEFINE_config_file(
+    "config", None, "Training config file (configs/*.py[:args]).", lock_config=True
+)
+_WORKDIR = flags.DEFINE_string("workdir", None, "Run directory (checkpoints, metrics, plots).")
+_COORDINATOR = flags.DEFINE_string("coordinator", None, "host:port of process 0 for multi-process runs.")
+_NUM_PROCESSES = flags.DEFINE_integer("num_processes", None, "Number of processes.")
+_PROCESS_ID = flags.DEFINE_integer("process_id", None, "This process's index.")
+
+
+def main(argv: list[str]) -> None:
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+    if _WORKDIR.value is None:
+        raise app.UsageError("--workdir is required")
+    from agra_jax.training import multihost
+
+    multihost.initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)
+    import jax
+
+    from agra_jax.training.loop import train
+    from agra_jax.training.task import build_task
+
+    config = _CONFIG.value
+    workdir = os.path.abspath(_WORKDIR.value)
+    os.makedirs(workdir, exist_ok=True)
+    task = build_task(config, workdir)  # validates every field before anything compiles
+    if jax.process_index() == 0:
+        resolved = config.to_json_best_effort(indent=2)
+        print(resolved)
+        with open(os.path.join(workdir, "config.json"), "w") as fh:
+            fh.write(resolved)
+    last = train(config, workdir, task)
+    if jax.process_index() == 0:
+        print(json.dumps({k: v for k, v in last.items() if v is not None}, indent=None))
+        task.after_training(last)
+
+
+def run() -> None:
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s: %(message)s")
+    app.run(main)
+
+
+if __name__ == "__main__":
+    run()

@@ -1,0 +1,176 @@
+"""The training loop: mesh, directly-sharded state, one jitted step, logging, checkpoints, resume.
+
+``train(config, workdir, task)`` runs ``config.train.num_steps`` steps of ``task`` (see
+:mod:`agra_jax.training.task`). Rerunning on the same workdir resumes from the latest complete
+checkpoint (params, optimizer, RNG, non-finite counters and the data iterator), so a run killed at
+any point continues with exactly the loss sequence of an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from typing import Any
+
+import flax.linen as nn
+import jax
+import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
+
+from agra_jax.training import mesh as mesh_lib
+from agra_jax.training.checkpoints import Checkpointer, PreemptionFlag
+from agra_jax.training.metrics import MetricWriter, Progress, peak_memory_gb, peak_tflops_per_device, throughput
+from agra_jax.training.optim import make_optimizer, param_labels
+from agra_jax.training.step import init_train_state, make_train_step
+
+log = logging.getLogger("agra_jax.train")
+
+
+class NonFiniteAbort(RuntimeError):
+    """Too many consecutive non-finite steps."""
+
+
+def _rules(config) -> tuple:
+    return tuple((name, tuple(axes) if isinstance(axes, list | tuple) else axes) for name, axes in config.mesh.rules)
+
+
+def build_state_fns(task, config, mesh):
+    """Abstract state, its shardings, labels, optimizer and the jitted init (creates sharded arrays)."""
+    rules = _rules(config)
+    rng = jax.random.PRNGKey(config.train.seed)
+    abstract_params = jax.eval_shape(task.init_params, rng)
+    labels = param_labels(mesh_lib.unbox(abstract_params), config.train.stage, task.freeze_backbone)
+    tx, schedules = make_optimizer(config.optim, config.train.num_steps, labels)
+    ema = config.train.ema_decay > 0
+
+    def boxed_state(key):
+        return init_train_state(task.init_params(key), tx, key, ema)
+
+    abstract_boxed = jax.eval_shape(boxed_state, rng)
+    with nn.logical_axis_rules(rules):
+        state_shardings = nn.logical_to_mesh_sharding(nn.get_partition_spec(abstract_boxed), mesh, rules)
+    abstract_state = jax.tree_util.tree_map(
+        lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), mesh_lib.unbox(abstract_boxed), state_shardings
+    )
+    init = jax.jit(lambda key: mesh_lib.unbox(boxed_state(key)), out_shardings=state_shardings)
+    return abstract_state, state_shardings, labels, tx, schedules, init
+
+
+def _frozen_shardings(frozen, mesh, rules):
+    specs = nn.get_partition_spec(frozen)
+    return nn.logical_to_mesh_sharding(specs, mesh, rules)
+
+
+def global_batch(local: dict[str, np.ndarray], sharding: NamedSharding) -> dict[str, jax.Array]:
+    """Assemble the global batch from each process's local slice (leading axis = batch)."""
+    return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v)) for k, v in local.items()}
+
+
+def train(config, workdir: str, task) -> dict[str, Any]:
+    """Run training; returns the last logged metrics (floats)."""
+    os.makedirs(workdir, exist_ok=True)
+    rules = _rules(config)
+    mesh = mesh_lib.make_mesh((config.mesh.data, config.mesh.fsdp, config.mesh.tensor, config.mesh.context))
+    batch_axes = ("data", "fsdp")
+    n_batch_shards = mesh.shape["data"] * mesh.shape["fsdp"]
+    if config.train.batch_size % n_batch_shards:
+        raise ValueError(
+            f"train.batch_size={config.train.batch_size} is not divisible by mesh.data x mesh.fsdp = {n_batch_shards}"
+        )
+    if config.train.batch_size % jax.process_count():
+        raise ValueError(f"train.batch_size={config.train.batch_size} not divisible by {jax.process_count()} processes")
+    local_batch = config.train.batch_size // jax.process_count()
+
+    with jax.set_mesh(mesh), nn.logical_axis_rules(rules):
+        abstract_state, state_shardings, labels, tx, schedules, init = build_state_fns(task, config, mesh)
+        frozen_boxed = task.init_frozen()
+        frozen_sh = _frozen_shardings(frozen_boxed, mesh, rules)
+        frozen = jax.device_put(mesh_lib.unbox(frozen_boxed), frozen_sh)
+        data_iter = task.data_iterator(local_batch, jax.process_index(), jax.process_count())
+
+        checkpointer = Checkpointer(
+            os.path.join(workdir, "checkpoints"),
+            keep_last=config.train.keep_last,
+            keep_period=config.train.keep_period or None,
+            async_save=config.train.async_checkpoint,
+        )
+        start = checkpointer.latest_step()
+        if start is not None:
+            state, _ = checkpointer.restore(start, abstract_state, data_iterator=data_iter)
+            log.info("resumed from %s/checkpoints/%d", workdir, start)
+        else:
+            state = init(jax.random.PRNGKey(config.train.seed))
+            state = task.load_initial_params(state)
+            start = 0
+
+        batch_sharding = NamedSharding(mesh, PartitionSpec(batch_axes))
+        step_fn = make_train_step(task.loss_fn, tx, labels, schedules, config.train.ema_decay)
+        jit_step = jax.jit(
+            step_fn,
+            in_shardings=(state_shardings, frozen_sh, batch_sharding),
+            out_shardings=(state_shardings, None),
+            donate_argnums=(0,),
+        )
+        flops = task.flops_per_step(config.train.batch_size)
+        peak = peak_tflops_per_device(config.train.peak_tflops)
+        writer = MetricWriter(workdir, tensorboard=config.train.tensorboard)
+        writer.truncate_after(start)
+        progress = Progress(config.train.num_steps, start)
+        preempt = PreemptionFlag().install()
+        cfg_json = json.loads(config.to_json_best_effort())
+        last: dict[str, Any] = {}
+        step = start
+        timer = time.perf_counter()
+        steps_since_log = 0
+        try:
+            while step < config.train.num_steps:
+                if config.train.profile_start >= 0 and step == config.train.profile_start:
+                    jax.profiler.start_trace(os.path.join(workdir, "profile"))
+                batch = global_batch(next(data_iter), batch_sharding)
+                state, metrics = jit_step(state, frozen, batch)
+                step += 1
+                steps_since_log += 1
+                if config.train.profile_start >= 0 and step == config.train.profile_start + config.train.profile_steps:
+                    jax.profiler.stop_trace()
+                if step % config.train.log_every == 0 or step == config.train.num_steps:
+                    metrics = jax.device_get(metrics)
+                    dt = (time.perf_counter() - timer) / steps_since_log
+                    timer, steps_since_log = time.perf_counter(), 0
+                    scalars = {k: float(np.asarray(v)) for k, v in metrics.items()}
+                    scalars.setdefault("loss_agra", None)
+                    scalars["lr"] = scalars.get("lr_action", scalars.get("lr_video"))
+                    scalars["step_time_s"] = dt
+                    scalars.update(throughput(dt, config.train.batch_size, flops, jax.device_count(), peak))
+                    scalars["peak_memory_gb"] = peak_memory_gb()
+                    scalars["nonfinite_total"] = float(state.nonfinite_total)
+                    writer.write(step, scalars)
+                    progress.update(step, f"loss {scalars['loss']:.4f}")
+                    last = scalars
+                    if int(state.nonfinite_streak) >= config.train.max_nonfinite:
+                        raise NonFiniteAbort(
+                            f"{int(state.nonfinite_streak)} consecutive non-finite steps at step {step} "
+                            f"(train.max_nonfinite={config.train.max_nonfinite})"
+                        )
+                stop = preempt.is_set()
+                if step % config.train.checkpoint_every == 0 or step == config.train.num_steps or stop:
+                    checkpointer.save(
+                        step,
+                        state,
+                        params=state.ema_params if state.ema_params is not None else state.params,
+                        config=cfg_json,
+                        stats=task.stats,
+                        data_iterator=data_iter,
+                        force=True,
+                    )
+                if stop:
+                    log.warning("%s received: checkpointed step %d, exiting", preempt.signal_name, step)
+                    break
+        finally:
+            checkpointer.close()
+            writer.close()
+            progress.close()
+            preempt.uninstall()
+        last["final_step"] = step
+        return last
