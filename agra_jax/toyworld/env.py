@@ -1,0 +1,161 @@
+"""Closed-loop simulator of the toy world, batch rollouts and a PNG grid of rollouts.
+
+``env = ToyWorldEnv(split, seed)``; ``obs = env.reset(episode_seed)``; ``obs, reward, done, info =
+env.step(action)``. Observations are dicts:
+
+- ``image`` uint8 ``[H, W, 3]``; ``state`` float32 ``[4]`` (hand_x, hand_y, grip, held); ``instruction`` str;
+- ``mask`` bool ``[H, W]`` hand-object interaction mask; ``class_map`` / ``instance_map`` uint8 ``[H, W]``;
+- ``privileged`` dict (target/box positions, held index) for the scripted expert only.
+
+``reward`` is 1.0 on the step that reaches success; ``done`` is success or ``t >= horizon``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+from agra_jax.toyworld.render import Frame, Renderer
+from agra_jax.toyworld.splits import sample_scene
+from agra_jax.toyworld.world import Scene, WorldError, WorldState, initial_state, is_success, step_state
+
+DEFAULT_HORIZON = 60
+
+
+class ToyWorldEnv:
+    def __init__(self, split: str = "id", seed: int = 0, height: int = 64, width: int = 96, horizon: int = 60):
+        if horizon < 1:
+            raise WorldError(f"horizon: need >= 1, got {horizon}")
+        self.split, self.seed, self.horizon = split, int(seed), int(horizon)
+        self.renderer = Renderer(height, width)
+        self.scene: Scene | None = None
+        self.state: WorldState | None = None
+        self.done = True
+        self._next_episode = 0
+
+    def reset(self, episode_seed: int | None = None, scene: Scene | None = None) -> dict:
+        """Start an episode: sample ``episode_seed``'s scene (default: the next one), or replay ``scene``."""
+        if scene is None:
+            if episode_seed is None:
+                episode_seed = self._next_episode
+            scene = sample_scene(self.split, self.seed, episode_seed)
+        self._next_episode = scene.episode_seed + 1
+        self.scene, self.state, self.done = scene.validate(), initial_state(scene), False
+        return self._obs()
+
+    def render(self) -> Frame:
+        return self.renderer.render(self.scene, self.state)
+
+    def _obs(self) -> dict:
+        f = self.render()
+        s, sc = self.state, self.scene
+        return {
+            "image": f.image,
+            "state": s.vector(),
+            "instruction": sc.instruction,
+            "mask": f.interaction,
+            "class_map": f.class_map,
+            "instance_map": f.instance_map,
+            "privileged": {
+                "target_object": sc.target_object,
+                "target_pos": s.obj_pos[sc.target_object].copy(),
+                "container_pos": np.asarray(sc.containers[sc.target_container].pos),
+                "held": s.held,
+            },
+        }
+
+    def step(self, action) -> tuple[dict, float, bool, dict]:
+        if self.state is None or self.done:
+            raise WorldError("step: call reset() first (episode not started or already done)")
+        step_state(self.state, action)
+        success = is_success(self.scene, self.state)
+        self.done = success or self.state.t >= self.horizon
+        info = {"success": success, "t": self.state.t, "held": self.state.held, "episode_seed": self.scene.episode_seed}
+        return self._obs(), float(success), self.done, info
+
+
+@dataclasses.dataclass
+class RolloutResult:
+    success: np.ndarray  # bool [E]
+    lengths: np.ndarray  # int [E], actions executed
+    frames: list[np.ndarray]  # per episode uint8 [lengths[e] + 1, H, W, 3]
+    instructions: list[str]
+    scenes: list[Scene]
+
+    @property
+    def success_rate(self) -> float:
+        return float(np.mean(self.success)) if len(self.success) else 0.0
+
+
+def rollout(
+    policy_fn: Callable[[dict], np.ndarray],
+    split: str = "id",
+    episodes: int | Sequence[int] = 8,
+    seed: int = 0,
+    horizon: int = DEFAULT_HORIZON,
+    height: int = 64,
+    width: int = 96,
+    keep_frames: bool = True,
+) -> RolloutResult:
+    """Run ``policy_fn`` closed loop on episode seeds ``range(episodes)`` (or the given list) of ``split``.
+
+    ``policy_fn(obs)`` returns one action ``[3]`` or an action chunk ``[K, 3]``, executed step by step
+    until it is used up or the episode ends. If it has a ``reset(obs)`` method, that is called first.
+    """
+    env = ToyWorldEnv(split, seed, height, width, horizon)
+    seeds = range(episodes) if isinstance(episodes, int) else list(episodes)
+    res = RolloutResult(np.zeros(len(seeds), bool), np.zeros(len(seeds), np.int64), [], [], [])
+    for e, ep in enumerate(seeds):
+        obs = env.reset(int(ep))
+        if hasattr(policy_fn, "reset"):
+            policy_fn.reset(obs)
+        frames, done, info = [obs["image"]], False, {"success": False}
+        while not done:
+            chunk = np.asarray(policy_fn(obs), np.float32)
+            for a in chunk.reshape(-1, chunk.shape[-1]):
+                obs, _, done, info = env.step(a)
+                if keep_frames:
+                    frames.append(obs["image"])
+                if done:
+                    break
+        res.success[e], res.lengths[e] = info["success"], env.state.t
+        res.frames.append(np.stack(frames) if keep_frames else np.zeros((0,), np.uint8))
+        res.instructions.append(env.scene.instruction)
+        res.scenes.append(env.scene)
+    return res
+
+
+def save_rollout_grid(
+    path: str | Path, result: RolloutResult, max_episodes: int = 8, columns: int = 8, scale: int = 2
+) -> Path:
+    """PNG: one row per episode (``columns`` frames evenly spaced over the episode, last frame included),
+    a green (success) or red (failure) border and the instruction above each row."""
+    n = min(max_episodes, len(result.frames))
+    if n == 0 or result.frames[0].ndim != 4:
+        raise WorldError("save_rollout_grid: the result holds no frames (rollout with keep_frames=True)")
+    h, w = result.frames[0].shape[1:3]
+    pad, caption = 2, 12
+    cell_h, cell_w = h * scale + 2 * pad, w * scale + 2 * pad
+    canvas = Image.new("RGB", (columns * cell_w, n * (cell_h + caption)), (255, 255, 255))
+    draw = ImageDraw.Draw(canvas)
+    for r in range(n):
+        frames = result.frames[r]
+        idx = np.unique(np.linspace(0, len(frames) - 1, columns).round().astype(int))
+        top = r * (cell_h + caption)
+        ok = bool(result.success[r])
+        draw.text(
+            (2, top), f"{'OK ' if ok else 'FAIL'} t={result.lengths[r]}: {result.instructions[r]}", fill=(0, 0, 0)
+        )
+        for c, t in enumerate(idx):
+            x0, y0 = c * cell_w, top + caption
+            draw.rectangle([x0, y0, x0 + cell_w - 1, y0 + cell_h - 1], fill=(30, 160, 60) if ok else (200, 40, 40))
+            tile = Image.fromarray(frames[t]).resize((w * scale, h * scale), Image.NEAREST)
+            canvas.paste(tile, (x0 + pad, y0 + pad))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    canvas.save(path)
+    return path
