@@ -38,7 +38,8 @@ def check_array(x: np.ndarray, dim: int, what: str, where: str) -> np.ndarray:
     if bad.any():
         rows, cols = np.nonzero(bad)
         raise DataError(
-            f"{where}: {what} holds {int(bad.sum())} non-finite value(s) (NaN/Inf), first at frame {rows[0]} dim {cols[0]}"
+            f"{where}: {what} holds {int(bad.sum())} non-finite value(s) (NaN/Inf), "
+            f"first at frame {rows[0]} dim {cols[0]}"
         )
     return x.astype(np.float32)
 

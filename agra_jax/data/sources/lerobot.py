@@ -222,7 +222,7 @@ class LeRobotSource(Source):
 
         def gather(spec, group):
             parts = []
-            for col, s, e, key in spec:
+            for col, s, e, _key in spec:
                 width = int(np.prod(self.features[col]["shape"]))
                 arr = check_array(arrays[col], width, f"column {col!r}", where)
                 parts.append(arr[:, s:e])
@@ -240,5 +240,6 @@ class LeRobotSource(Source):
 
     def frames(self, pos: int, frame_idx: np.ndarray) -> np.ndarray:
         ts = self.low_dim(pos).timestamps[np.asarray(frame_idx)]
-        video_fps = float(self.features[self.video_key].get("info", {}).get("video.fps", self.fps))
+        feature = self.features[self.video_key]
+        video_fps = float((feature.get("info") or feature.get("video_info") or {}).get("video.fps", self.fps))
         return decode_at(self._video_file(self._episodes[pos]), ts, video_fps, where=f"{self.describe(pos)}: ")
