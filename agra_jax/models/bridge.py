@@ -1,0 +1,122 @@
+"""Multi-layer bridge from video-DiT hidden states to the action DiT's guidance ``G_j`` (Flax Linen),
+twin of ``agra_jax.torch_ref.bridge.Bridge``.
+
+``Proj`` = affine LayerNorm + ``num_layers`` pre-norm self-attention blocks at the cross-attention
+width (GR00T's ``vlln`` + ``vl_self_attention``: ``x += Attn(LN_1(x))``, ``x += FF(LN_3(x))``,
+GELU(tanh), affine LayerNorms, biases everywhere; layers under ``nn.scan``).
+
+``Bridge(cfg).apply(v, hidden)`` with ``hidden [S, B, Nv, D]``: the ``S`` source layers
+(``BridgeConfig.sources``; ``S = num_blocks`` in ``multi`` mode, 1 in ``single`` mode). One shared
+``Proj`` folds ``S`` into the batch; ``shared=False`` applies one ``Proj`` per source (``nn.vmap``).
+Returns ``G [num_blocks, B, Nv, D]`` (the single source broadcast to every block in ``single`` mode).
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from agra_jax.models.layers import attention, dense, remat_policy
+from agra_jax.models.wam_config import BridgeConfig
+
+F32 = jnp.float32
+
+
+class AffineLayerNorm(nn.Module):
+    """``torch.nn.LayerNorm`` with weight/bias (statistics in fp32); params ``scale``/``bias``."""
+
+    eps: float = 1e-5
+    dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        d = x.shape[-1]
+        scale = self.param("scale", nn.with_logical_partitioning(nn.initializers.ones, ("norm",)), (d,))
+        bias = self.param("bias", nn.with_logical_partitioning(nn.initializers.zeros, ("norm",)), (d,))
+        x32 = x.astype(F32)
+        mean = jnp.mean(x32, axis=-1, keepdims=True)
+        var = jnp.mean(jnp.square(x32 - mean), axis=-1, keepdims=True)
+        y = (x32 - mean) * jax.lax.rsqrt(var + self.eps) * scale + bias
+        return y.astype(jnp.dtype(self.dtype))
+
+
+class BridgeBlock(nn.Module):
+    cfg: BridgeConfig
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        cfg, dtype = self.cfg, jnp.dtype(self.cfg.dtype)
+        b, n, d = x.shape
+        h = AffineLayerNorm(cfg.norm_eps, cfg.dtype, name="norm1")(x)
+        q, k, v = (
+            dense(d, f"to_{p}", ("embed", "heads"), dtype=dtype, use_bias=True)(h).reshape(
+                b, n, cfg.num_heads, cfg.head_dim
+            )
+            for p in "qkv"
+        )
+        a = attention(q, k, v, implementation=cfg.attention_impl).reshape(b, n, d)
+        x = x + dense(d, "to_out", ("heads", "embed"), dtype=dtype, use_bias=True)(a)
+        h = AffineLayerNorm(cfg.norm_eps, cfg.dtype, name="norm3")(x)
+        h = dense(cfg.ff_mult * d, "proj_in", ("embed", "mlp"), dtype=dtype, use_bias=True)(h)
+        return x + dense(d, "proj_out", ("mlp", "embed"), dtype=dtype, use_bias=True)(jax.nn.gelu(h, approximate=True))
+
+
+class _ScannedBridgeBlock(nn.Module):
+    cfg: BridgeConfig
+
+    @nn.compact
+    def __call__(self, x, _):
+        block = BridgeBlock
+        if self.cfg.remat != "none":
+            block = nn.remat(BridgeBlock, policy=remat_policy(self.cfg.remat), prevent_cse=False)
+        return block(self.cfg, name="block")(x), None
+
+
+class Proj(nn.Module):
+    """``LayerNorm`` + ``num_layers`` self-attention blocks; ``[B, Nv, D] -> [B, Nv, D]``."""
+
+    cfg: BridgeConfig
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        cfg = self.cfg
+        x = AffineLayerNorm(cfg.norm_eps, cfg.dtype, name="norm")(x)
+        scan = nn.scan(
+            _ScannedBridgeBlock,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            length=cfg.num_layers,
+            metadata_params={nn.PARTITION_NAME: "layers"},
+        )
+        x, _ = scan(cfg, name="blocks")(x, None)
+        return x
+
+
+class Bridge(nn.Module):
+    """See the module docstring. ``num_blocks``: action-DiT blocks (length of the output)."""
+
+    cfg: BridgeConfig
+    num_blocks: int
+
+    @nn.compact
+    def __call__(self, hidden: jax.Array) -> jax.Array:
+        cfg = self.cfg.validate()
+        s, b, n, d = hidden.shape
+        want = 1 if cfg.mode == "single" else self.num_blocks
+        if s != want or d != cfg.width:
+            raise ValueError(
+                f"bridge input must be [{want}, B, Nv, width={cfg.width}] ({cfg.mode} mode), got {hidden.shape}"
+            )
+        if cfg.shared or s == 1:
+            g = Proj(cfg, name="proj")(hidden.reshape(s * b, n, d)).reshape(s, b, n, d)
+        else:
+            per_tap = nn.vmap(
+                Proj,
+                variable_axes={"params": 0},
+                split_rngs={"params": True},
+                in_axes=0,
+                metadata_params={nn.PARTITION_NAME: "taps"},
+            )
+            g = per_tap(cfg, name="proj")(hidden)
+        return jnp.broadcast_to(g, (self.num_blocks, b, n, d)) if s == 1 else g
