@@ -1,0 +1,226 @@
+"""Toy world: expert success per split, masks vs rendered colours, split disjointness, determinism, env API."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from agra_jax.toyworld import (
+    CLASSES,
+    SPLITS,
+    ExpertPolicy,
+    RandomPolicy,
+    Renderer,
+    Scene,
+    ToyWorldEnv,
+    WorldError,
+    rollout,
+    sample_scene,
+    save_rollout_grid,
+)
+from agra_jax.toyworld.render import HAND_COLORS, container_floor
+from agra_jax.toyworld.splits import (
+    HELDOUT_COMBOS,
+    INSTANCE_POSITIONS,
+    SEEN_COMBOS,
+    TEST_BACKGROUNDS,
+    TEST_TABLES,
+    TRAIN_BACKGROUNDS,
+    TRAIN_TABLES,
+)
+from agra_jax.toyworld.world import (
+    COLORS,
+    CONTAINER_COLORS,
+    INSTANCE_CONTAINER0,
+    INSTANCE_OBJECT0,
+    INSTANCE_ROBOT,
+    OBJECT_RADIUS,
+    WORLD_H,
+    WORLD_W,
+)
+
+EVAL_SEED = 7
+
+
+@pytest.mark.parametrize("split", SPLITS)
+def test_expert_succeeds_closed_loop_and_random_does_not(split):
+    expert = rollout(ExpertPolicy(noise=0.1, seed=1), split, 40, seed=EVAL_SEED, horizon=60, keep_frames=False)
+    assert expert.success_rate >= 0.95, (split, expert.success_rate, expert.lengths)
+    assert expert.lengths[expert.success].max() <= 60
+    rand = rollout(RandomPolicy(seed=1), split, 40, seed=EVAL_SEED, horizon=60, keep_frames=False)
+    assert rand.success_rate <= 0.1, (split, rand.success_rate)
+    assert np.all(rand.lengths[~rand.success] == 60)
+
+
+def _check_frame(obs: dict, scene: Scene, held: int) -> None:
+    img, inst, cls, inter = obs["image"], obs["instance_map"], obs["class_map"], obs["mask"]
+    # Every object's pixels carry exactly its colour, and its colour appears nowhere else except on
+    # other objects of the same colour; the class map names its shape.
+    for j, o in enumerate(scene.objects):
+        m = inst == INSTANCE_OBJECT0 + j
+        assert m.any(), f"object {j} fully hidden"
+        assert np.all(img[m] == COLORS[o.color])
+        assert np.all(cls[m] == CLASSES.index(o.shape))
+        same = np.all(img == COLORS[o.color], axis=-1)
+        owners = {INSTANCE_OBJECT0 + k for k, p in enumerate(scene.objects) if p.color == o.color}
+        assert np.isin(inst[same], list(owners)).all()
+    for i, c in enumerate(scene.containers):
+        m = inst == INSTANCE_CONTAINER0 + i
+        colours = {tuple(CONTAINER_COLORS[c.color]), container_floor(c.color)}
+        assert {tuple(v) for v in img[m].tolist()} <= colours
+        assert np.all(cls[m] == CLASSES.index("container"))
+    robot = inst == INSTANCE_ROBOT
+    hand_px = np.zeros_like(robot)
+    for rgb in HAND_COLORS.values():
+        hand_px |= np.all(img == rgb, axis=-1)
+    assert np.array_equal(robot, hand_px) and np.all(cls[robot] == CLASSES.index("robot"))
+    gripper = np.all(img == HAND_COLORS["palm"], axis=-1) | np.all(img == HAND_COLORS["finger"], axis=-1)
+    target = inst == INSTANCE_OBJECT0 + scene.target_object
+    assert np.array_equal(inter, gripper | target) and gripper.any()
+    assert np.all(cls[inst == 0] <= CLASSES.index("table"))
+    # The target's pixels lie around its world position (within its size plus a pixel; the hand may occlude).
+    h, w = img.shape[:2]
+    ys, xs = np.nonzero(target)
+    px, py = obs["privileged"]["target_pos"] * [w / WORLD_W, h / WORLD_H]
+    reach = 1.2 * OBJECT_RADIUS * h / WORLD_H + 1.0
+    assert np.all(np.hypot(xs + 0.5 - px, ys + 0.5 - py) <= reach)
+    if held < 0 and inst[int(py), int(px)] != INSTANCE_ROBOT:
+        assert target[int(py), int(px)]
+
+
+@pytest.mark.parametrize("split", ["id", "attribute", "semantic"])
+def test_masks_align_with_rendered_colours(split):
+    env, expert = ToyWorldEnv(split, seed=3), ExpertPolicy()
+    for ep in range(3):
+        obs = env.reset(ep)
+        _check_frame(obs, env.scene, -1)
+        done, seen_held = False, False
+        while not done:
+            obs, _, done, info = env.step(expert(obs))
+            _check_frame(obs, env.scene, info["held"])
+            if info["held"] == env.scene.target_object:
+                seen_held = True
+                # the carried object sits between the fingers, inside the interaction mask
+                assert obs["mask"][obs["instance_map"] == INSTANCE_OBJECT0 + info["held"]].all()
+        assert info["success"] and seen_held
+
+
+def _combos(scene: Scene) -> list[tuple[str, str]]:
+    return [(o.shape, o.color) for o in scene.objects]
+
+
+def test_splits_are_disjoint_as_specified():
+    assert set(TRAIN_TABLES).isdisjoint(TEST_TABLES) and set(TRAIN_BACKGROUNDS).isdisjoint(TEST_BACKGROUNDS)
+    assert HELDOUT_COMBOS.isdisjoint(SEEN_COMBOS) and len(HELDOUT_COMBOS) == 6
+    # every shape and every colour is still seen in training, only the combination is new
+    assert {s for s, _ in HELDOUT_COMBOS} <= {s for s, _ in SEEN_COMBOS}
+    assert {c for _, c in HELDOUT_COMBOS} <= {c for _, c in SEEN_COMBOS}
+    n = 120
+    scenes = {split: [sample_scene(split, 0, e) for e in range(n)] for split in SPLITS}
+    for split, ss in scenes.items():
+        for s in ss:
+            train_tex = split != "attribute"
+            assert (s.table.name in TRAIN_TABLES) == train_tex and (s.background.name in TRAIN_BACKGROUNDS) == train_tex
+            assert (
+                s.table.name in TRAIN_TABLES + TEST_TABLES and s.background.name in TRAIN_BACKGROUNDS + TEST_BACKGROUNDS
+            )
+            combos, t = _combos(s), _combos(s)[s.target_object]
+            others = [c for k, c in enumerate(combos) if k != s.target_object]
+            if split == "instance":
+                assert t in HELDOUT_COMBOS and all(c in SEEN_COMBOS for c in others)
+                assert s.objects[s.target_object].pos == INSTANCE_POSITIONS[s.episode_seed % 5]
+            else:
+                assert all(c in SEEN_COMBOS for c in combos)
+            if split == "semantic":
+                assert len(s.objects) == 4 and len(s.containers) == 2
+            else:  # ID-like: at most 3 objects, every distractor differs from the target in both words
+                assert 2 <= len(s.objects) <= 3 and 1 <= len(s.containers) <= 2
+                assert all(c[0] != t[0] and c[1] != t[1] for c in others)
+    # semantic: groups of 4 trials = {a, b} x {as sampled, swapped}; pick scenarios need both words
+    kinds = set()
+    for g in range(n // 4):
+        group = scenes["semantic"][4 * g : 4 * g + 4]
+        meta = group[0].meta
+        kinds.add(meta["kind"])
+        assert {s.meta["scenario"] for s in group} == {g}
+        assert [s.meta["swapped"] for s in group] == [False, False, True, True]
+        ia, ib = meta["candidates"]
+        if meta["kind"] == "pick":
+            a, b = _combos(group[0])[ia], _combos(group[0])[ib]
+            assert (a[0] == b[0]) != (a[1] == b[1])
+            assert [s.target_object for s in group] == [ia, ib, ia, ib]
+            assert group[2].objects[ia].pos == group[0].objects[ib].pos
+            assert group[2].objects[ib].pos == group[0].objects[ia].pos
+        else:
+            assert [s.target_container for s in group] == [0, 1, 0, 1]
+            assert group[2].containers[0].pos == group[0].containers[1].pos
+        assert len({s.instruction for s in group}) == 2
+    assert kinds == {"pick", "place"}
+
+
+def test_rendering_is_deterministic_from_the_seed():
+    def run(split, seed, ep):
+        env, expert = ToyWorldEnv(split, seed), ExpertPolicy(noise=0.2, seed=5)
+        obs, frames, done = env.reset(ep), [], False
+        frames.append(obs["image"])
+        while not done:
+            obs, _, done, _ = env.step(expert(obs))
+            frames.append(obs["image"])
+        return np.stack(frames), env.scene
+
+    a, sa = run("attribute", 11, 2)  # attribute has the random speckle texture
+    b, sb = run("attribute", 11, 2)
+    assert np.array_equal(a, b) and sa == sb
+    assert Scene.from_dict(sa.to_dict()) == sa
+    c, _ = run("attribute", 12, 2)
+    d, _ = run("attribute", 11, 3)
+    assert not np.array_equal(a[0], c[0]) and not np.array_equal(a[0], d[0])
+
+
+def test_render_size_is_configurable_and_validated():
+    scene = sample_scene("id", 0, 0)
+    env = ToyWorldEnv("id", 0, height=48, width=128)
+    obs = env.reset(scene=scene)
+    assert obs["image"].shape == (48, 128, 3) and obs["mask"].shape == (48, 128)
+    with pytest.raises(WorldError, match="height"):
+        Renderer(50, 96)
+    with pytest.raises(WorldError, match="split"):
+        sample_scene("novel", 0, 0)
+
+
+def test_env_api_and_chunked_policies(tmp_path):
+    env = ToyWorldEnv("id", seed=0, horizon=60)
+    with pytest.raises(WorldError, match="reset"):
+        env.step([0, 0, 0])
+    obs = env.reset(4)
+    assert obs["image"].dtype == np.uint8 and obs["image"].shape == (64, 96, 3)
+    assert obs["state"].dtype == np.float32 and obs["state"].shape == (4,)
+    assert obs["instruction"].startswith("put the ") and obs["instruction"].endswith(" box")
+    assert obs["mask"].dtype == bool and obs["class_map"].dtype == np.uint8
+    with pytest.raises(WorldError, match="action"):
+        env.step([0.0, np.nan, 0.0])
+    expert, rewards, done = ExpertPolicy(), [], False
+    while not done:
+        obs, r, done, info = env.step(expert(obs))
+        rewards.append(r)
+    assert info["success"] and rewards[-1] == 1.0 and sum(rewards) == 1.0
+    with pytest.raises(WorldError, match="done"):
+        env.step([0, 0, 0])
+
+    calls = []
+
+    def still(obs):  # an action-chunk policy: 7 steps of "stay" per call
+        calls.append(1)
+        return np.zeros((7, 3), np.float32)
+
+    res = rollout(still, "semantic", [0, 1], seed=0, horizon=20)
+    assert not res.success.any() and res.lengths.tolist() == [20, 20] and len(calls) == 6
+    assert res.frames[0].shape == (21, 64, 96, 3)
+
+    good = rollout(ExpertPolicy(), "instance", 3, seed=0)
+    path = save_rollout_grid(tmp_path / "grid.png", good, columns=5, scale=2)
+    img = np.asarray(Image.open(path))
+    assert img.shape == (3 * (64 * 2 + 4 + 12), 5 * (96 * 2 + 4), 3)
+    # a success border is green: the pixel left of the first tile of row 0
+    assert tuple(img[12, 0]) == (30, 160, 60)
