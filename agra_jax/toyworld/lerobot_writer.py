@@ -33,6 +33,7 @@ import pyarrow.parquet as pq
 from agra_jax.toyworld.env import DEFAULT_HORIZON, ToyWorldEnv
 from agra_jax.toyworld.expert import ExpertPolicy
 from agra_jax.toyworld.render import TEXTURES
+from agra_jax.toyworld.splits import sample_scene
 from agra_jax.toyworld.world import (
     ACTION_HIGH,
     ACTION_LOW,
@@ -205,13 +206,14 @@ def write_dataset(
     root = Path(out)
     if episodes < 1:
         raise WorldError(f"episodes: need >= 1, got {episodes}")
+    env = ToyWorldEnv(split, seed, height, width, horizon)  # validates sizes and horizon before touching disk
+    sample_scene(split, seed, 0)  # validates split and seed
     if root.exists() and any(root.iterdir()):
         if not overwrite:
             raise WorldError(f"out: {root} exists and is not empty (pass overwrite=True / --overwrite)")
         shutil.rmtree(root)
     for d in ("meta", "toyworld/masks"):
         (root / d).mkdir(parents=True, exist_ok=True)
-    env = ToyWorldEnv(split, seed, height, width, horizon)
     tasks: dict[str, int] = {}
     ep_rows, stat_rows, scene_rows, skipped, lengths, all_states, all_actions = [], [], [], [], [], [], []
     total, ep_seed, t0 = 0, 0, time.perf_counter()
