@@ -107,7 +107,7 @@ def open_mixture(data_config, *, require_stats: bool = True) -> Mixture:
                 f"DataConfig.max_state_dim/max_action_dim ({ds}/{da}) smaller than source {src.name}'s "
                 f"{src.state_dim}/{src.action_dim}"
             )
-    stats = load_stats(cfg.stats_path) if cfg.stats_path else {}
+    stats = load_stats(cfg.stats_path) if cfg.stats_path and require_stats else {}
     normalizers = []
     for i, src in enumerate(sources):
         modes = cfg.norm_modes(i) if require_stats else {}
