@@ -3,6 +3,8 @@ parameter count, frame-count rules, normalisation, strict loading and config val
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -17,9 +19,9 @@ from agra_jax.models.vae import (
     LATENTS_MEAN,
     LATENTS_STD,
     WanVAE,
+    abstract_params,
     count_params,
     denormalize,
-    init_vae,
     normalize,
     vae_config,
 )
@@ -34,6 +36,12 @@ FP32 = dict(param_dtype="float32", dtype="float32")
 FRAMES, HEIGHT, WIDTH = 17, 40, 56
 
 
+def _torch_encode(model, video: np.ndarray) -> np.ndarray:
+    with torch.no_grad():
+        mean = model.encode(torch.from_numpy(video).permute(0, 4, 1, 2, 3)).latent_dist.mean
+    return to_numpy(mean.permute(0, 2, 3, 4, 1))
+
+
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     model = diffusers.AutoencoderKLWan(**TINY).eval()
@@ -41,19 +49,23 @@ def reference(tmp_path_factory):
     path = tmp_path_factory.mktemp("wan_vae")
     model.save_pretrained(path)
     g = np.random.default_rng(0)
-    video = np.tanh(g.standard_normal((2, FRAMES, HEIGHT, WIDTH, 3))).astype(np.float32)
+    video = np.tanh(g.standard_normal((1, FRAMES, HEIGHT, WIDTH, 3))).astype(np.float32)
     latents = g.standard_normal((1, 5, HEIGHT // 8, WIDTH // 8, 16)).astype(np.float32)
     with torch.no_grad():
-        mean = model.encode(torch.from_numpy(video).permute(0, 4, 1, 2, 3)).latent_dist.mean
         decoded = model.decode(torch.from_numpy(latents).permute(0, 4, 1, 2, 3)).sample
-    ref = dict(mean=to_numpy(mean.permute(0, 2, 3, 4, 1)), decoded=to_numpy(decoded.permute(0, 2, 3, 4, 1)))
+    ref = dict(mean=_torch_encode(model, video), decoded=to_numpy(decoded.permute(0, 2, 3, 4, 1)))
     return model, str(path), video, latents, ref
 
 
+@functools.partial(jax.jit, static_argnums=(0, 3))
+def _apply(module, variables, x, method):
+    return module.apply(variables, x, method=method)
+
+
 def _check(module, variables, video, latents, ref):
-    mean = jax.jit(lambda v, x: module.apply(v, x, method="encode"))(variables, video)
-    decoded = jax.jit(lambda v, z: module.apply(v, z, method="decode"))(variables, latents)
-    assert mean.shape == (2, 5, HEIGHT // 8, WIDTH // 8, 16) == ref["mean"].shape
+    mean = _apply(module, variables, video, "encode")
+    decoded = _apply(module, variables, latents, "decode")
+    assert mean.shape == (1, 5, HEIGHT // 8, WIDTH // 8, 16) == ref["mean"].shape
     assert decoded.shape == (1, 17, HEIGHT, WIDTH, 3) == ref["decoded"].shape
     assert mean.dtype == decoded.dtype == jnp.float32
     enc_err, dec_err = rel_err(mean, ref["mean"]), rel_err(decoded, ref["decoded"])
@@ -100,13 +112,13 @@ def test_original_format_parity(reference, tmp_path):
 def test_bf16_default_and_strict_loading(reference, tmp_path):
     from safetensors.torch import save_file
 
-    model, path, video, _, ref = reference
+    model, path, _, _, _ = reference
     module, variables = load_torch("wan_vae", path)  # frozen default: bf16 weights and compute
-    leaves = jax.tree_util.tree_leaves(variables)
-    assert all(x.dtype == jnp.bfloat16 for x in leaves)
-    mean = module.apply(variables, video[:1, :5], method="encode")
-    assert mean.dtype == jnp.float32
-    assert rel_err(mean, ref["mean"][:1, :2]) < 0.1  # causal: the first 5 frames give the first 2 latents
+    assert all(x.dtype == jnp.bfloat16 for x in jax.tree_util.tree_leaves(variables))
+    images = np.tanh(np.random.default_rng(5).standard_normal((2, 1, HEIGHT, WIDTH, 3))).astype(np.float32)
+    mean = _apply(module, variables, images, "encode")  # a batch of two single frames (images)
+    assert mean.dtype == jnp.float32 and mean.shape == (2, 1, HEIGHT // 8, WIDTH // 8, 16)
+    assert rel_err(mean, _torch_encode(model, images)) < 0.05
 
     state = {k: v.contiguous() for k, v in model.state_dict().items()}
     del state["decoder.up_blocks.1.resnets.0.conv_shortcut.weight"]
@@ -131,14 +143,20 @@ def test_full_size_parameter_count():
 
 def test_frame_count_rules():
     cfg = vae_config("tiny", **FP32)
-    module, variables = init_vae(cfg, jax.random.PRNGKey(0))
-    for frames, latent_frames in ((1, 1), (5, 2), (9, 3)):
-        mean = module.apply(variables, jnp.zeros((1, frames, 16, 24, 3)), method="encode")
-        assert mean.shape == (1, latent_frames, 2, 3, 16)
-        assert module.apply(variables, mean, method="decode").shape == (1, frames, 16, 24, 3)
+    module = WanVAE(cfg)
+    variables = abstract_params(cfg)  # shapes only: the module's own checks run while tracing
+    variables = {"params": variables}
+
+    def shape(x, method):
+        return jax.eval_shape(lambda v, y: module.apply(v, y, method=method), variables, x).shape
+
+    for frames, latent_frames in ((1, 1), (5, 2), (17, 5)):
+        mean_shape = shape(jax.ShapeDtypeStruct((2, frames, 16, 24, 3), jnp.float32), "encode")
+        assert mean_shape == (2, latent_frames, 2, 3, 16)
+        assert shape(jax.ShapeDtypeStruct(mean_shape, jnp.float32), "decode") == (2, frames, 16, 24, 3)
     for frames in (2, 4, 16, 18):
         with pytest.raises(ConfigError, match=rf"T={frames} frames; accepted frame counts are 1 \+ 4k \(1, 5, 9"):
-            module.apply(variables, jnp.zeros((1, frames, 16, 24, 3)), method="encode")
+            shape(jax.ShapeDtypeStruct((1, frames, 16, 24, 3), jnp.float32), "encode")
     assert cfg.latent_shape((2, 93, 704, 1280, 3)) == (2, 24, 88, 160, 16)
     assert cfg.video_shape((2, 24, 88, 160, 16)) == (2, 93, 704, 1280, 3)
     with pytest.raises(ConfigError, match="multiples of 8"):

@@ -89,11 +89,19 @@ def table(cfg: VAEConfig) -> list[Row]:
     flat, width = 0, stages[-1]
     for i, out_dim in enumerate(stages[::-1]):
         for r in range(cfg.num_res_blocks + 1):
-            key = f"decoder.up_blocks.{i}.resnets.{r}", f"decoder.upsamples.{flat}", f"decoder/up_blocks_{i}/resnets_{r}"
+            key = (
+                f"decoder.up_blocks.{i}.resnets.{r}",
+                f"decoder.upsamples.{flat}",
+                f"decoder/up_blocks_{i}/resnets_{r}",
+            )
             rows += _resnet(*key, shortcut=width != out_dim)
             flat, width = flat + 1, out_dim
         if i != last:
-            key = f"decoder.up_blocks.{i}.upsamplers.0", f"decoder.upsamples.{flat}", f"decoder/up_blocks_{i}/upsamplers_0"
+            key = (
+                f"decoder.up_blocks.{i}.upsamplers.0",
+                f"decoder.upsamples.{flat}",
+                f"decoder/up_blocks_{i}/upsamplers_0",
+            )
             rows += _resample(*key, temporal=temporal_up[i])
             flat, width = flat + 1, out_dim // 2
     rows += [("decoder.norm_out.gamma", "decoder.head.0.gamma", "decoder/norm_out/gamma", GAMMA_3D)]

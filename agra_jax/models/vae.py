@@ -127,9 +127,7 @@ class VAEConfig:
         tc, sc = self.temporal_compression, self.spatial_compression
         if t < 1 or (t - 1) % tc:
             accepted = ", ".join(str(1 + tc * k) for k in range(6))
-            raise ConfigError(
-                f"WanVAE.encode: got T={t} frames; accepted frame counts are 1 + {tc}k ({accepted}, ...)"
-            )
+            raise ConfigError(f"WanVAE.encode: got T={t} frames; accepted frame counts are 1 + {tc}k ({accepted}, ...)")
         if h % sc or w % sc:
             raise ConfigError(f"WanVAE.encode: H={h}, W={w} must be multiples of {sc} (spatial compression)")
         return (b, 1 + (t - 1) // tc, h // sc, w // sc, self.z_dim)

@@ -45,9 +45,7 @@ def causal_conv3d(
     """
     kt, kh, kw = kernel
     padding = ((kt - 1, 0), (kh // 2, kh // 2), (kw // 2, kw // 2)) if causal else "VALID"
-    return nn.Conv(
-        features, kernel, strides=stride, padding=padding, dtype=dtype, param_dtype=param_dtype, name=name
-    )
+    return nn.Conv(features, kernel, strides=stride, padding=padding, dtype=dtype, param_dtype=param_dtype, name=name)
 
 
 class ChannelRMSNorm(nn.Module):
