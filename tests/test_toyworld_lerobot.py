@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from agra_jax.data.toyworld import main as cli_main
-from agra_jax.toyworld import Scene, ToyWorldEnv, WorldError, write_dataset
+from agra_jax.toyworld import Scene, ToyWorldEnv, WorldError, read_ground_truth, read_scene, write_dataset
 from agra_jax.toyworld.lerobot_writer import ANNOTATION_KEY, COLUMNS, VIDEO_KEY
 
 H, W, FPS = 48, 80, 10
@@ -126,7 +126,8 @@ def test_parquet_video_and_masks_read_back(dataset):
         assert images.shape == (n, H, W, 3)
         err = np.abs(images.astype(np.int16) - frames.astype(np.int16))
         assert err.max() <= 3 and err.mean() < 0.5, (err.max(), err.mean())
-        masks = np.load(root / f"toyworld/masks/episode_{i:06d}.npz")
+        masks = read_ground_truth(root, i)
+        assert read_scene(root, i) == Scene.from_dict(row["scene"])
         assert masks["class_map"].shape == masks["instance_map"].shape == (n, H, W)
         assert masks["class_map"].dtype == np.uint8 and masks["interaction"].dtype == bool
         assert np.array_equal(masks["interaction"], inter)

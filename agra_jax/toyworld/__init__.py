@@ -7,7 +7,7 @@ Modules: ``world`` (vocabulary, scene, kinematics), ``render`` (RGB + class/inst
 
 from agra_jax.toyworld.env import RolloutResult, ToyWorldEnv, rollout, save_rollout_grid
 from agra_jax.toyworld.expert import ExpertPolicy, RandomPolicy
-from agra_jax.toyworld.lerobot_writer import write_dataset
+from agra_jax.toyworld.lerobot_writer import read_ground_truth, read_scene, write_dataset
 from agra_jax.toyworld.render import Frame, Renderer
 from agra_jax.toyworld.splits import SPLITS, sample_scene
 from agra_jax.toyworld.world import CLASSES, Scene, WorldError
@@ -23,6 +23,8 @@ __all__ = [
     "Scene",
     "ToyWorldEnv",
     "WorldError",
+    "read_ground_truth",
+    "read_scene",
     "rollout",
     "sample_scene",
     "save_rollout_grid",

@@ -50,6 +50,7 @@ from agra_jax.toyworld.world import (
     TABLE,
     WORLD_H,
     WORLD_W,
+    Scene,
     WorldError,
 )
 
@@ -341,3 +342,24 @@ def write_dataset(
     }
     (root / "toyworld/info.json").write_text(json.dumps({**summary, "args": args, "world": world}, indent=2))
     return summary
+
+
+def read_ground_truth(root: str | Path, episode_index: int) -> dict[str, np.ndarray]:
+    """The side file of an episode: ``class_map``, ``instance_map`` uint8 ``[T, H, W]``, ``interaction`` bool."""
+    path = Path(root) / MASK_PATH.format(episode_index=episode_index)
+    if not path.exists():
+        raise WorldError(f"episode {episode_index}: missing ground-truth file {path}")
+    with np.load(path) as z:
+        return {k: z[k] for k in ("class_map", "instance_map", "interaction")}
+
+
+def read_scene(root: str | Path, episode_index: int) -> Scene:
+    """The ``Scene`` that re-creates episode ``episode_index`` (``ToyWorldEnv.reset(scene=...)``)."""
+    path = Path(root) / "toyworld/episodes.jsonl"
+    if not path.exists():
+        raise WorldError(f"missing toy-world episode file {path}")
+    for line in path.read_text().splitlines():
+        row = json.loads(line)
+        if row["episode_index"] == episode_index:
+            return Scene.from_dict(row["scene"])
+    raise WorldError(f"{path}: no episode {episode_index}")
