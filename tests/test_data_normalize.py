@@ -51,7 +51,8 @@ def test_stats_cli_config_and_flags(root, tmp_path):
         "import ml_collections\n"
         "def get_config():\n"
         "    c = ml_collections.ConfigDict()\n"
-        f"    c.data = dict(sources=[dict(name='toy', format='lerobot', path={root!r})], stats_path={str(tmp_path / 'a.json')!r})\n"
+        f"    c.data = dict(sources=[dict(name='toy', format='lerobot', path={root!r})],\n"
+        f"                  stats_path={str(tmp_path / 'a.json')!r})\n"
         "    return c\n"
     )
     env = {"JAX_PLATFORMS": "cpu", "PATH": "/usr/bin:/bin"}
