@@ -138,19 +138,6 @@ def frame_sigma(cfg: WAMConfig, sigma: jax.Array, cond: jax.Array) -> jax.Array:
     return s if cfg.cond_frame_sigma is None else jnp.where(cond > 0, cfg.cond_frame_sigma, s)
 
 
-def video_taps(cfg: WAMConfig) -> dict[str, tuple[int, ...]]:
-    """Layers tapped in each pass (``"video"``, ``"action_cond"``); a missing key = pass not run."""
-    taps: dict[str, set[int]] = {}
-    if cfg.lambda_video > 0 or cfg.head_pass == "video" or (cfg.agra and cfg.aligned_pass == "video"):
-        taps["video"] = set()
-    if cfg.head_pass == "action_cond" or (cfg.agra and cfg.aligned_pass == "action_cond"):
-        taps["action_cond"] = set()
-    taps[cfg.head_pass] |= set(cfg.bridge_sources)
-    if cfg.agra:
-        taps[cfg.aligned_pass] |= set(cfg.agra_layers)
-    return {k: tuple(sorted(v)) for k, v in taps.items()}
-
-
 def _cfg(model_or_cfg) -> WAMConfig:
     return model_or_cfg.cfg if isinstance(model_or_cfg, WorldActionModel) else model_or_cfg
 
@@ -184,7 +171,7 @@ def compute_loss(
     cond = condition_mask(cfg, b, t)
     condb = cond.astype(bool)[:, :, None, None, None]
     text = batch["text"]
-    taps = video_taps(cfg)
+    taps = cfg.pass_taps()
     hidden: dict[str, dict[int, jax.Array]] = {}
     metrics: dict[str, jax.Array] = {}
     total = jnp.zeros((), F32)

@@ -201,6 +201,18 @@ class WAMConfig:
     def bridge_sources(self) -> tuple[int, ...]:
         return self.bridge.sources(self.video.num_layers, self.action.num_blocks)
 
+    def pass_taps(self) -> dict[str, tuple[int, ...]]:
+        """Layers tapped in each video pass (``"video"``, ``"action_cond"``); a missing key = pass not run."""
+        taps: dict[str, set[int]] = {}
+        if self.lambda_video > 0 or self.head_pass == "video" or (self.agra and self.aligned_pass == "video"):
+            taps["video"] = set()
+        if self.head_pass == "action_cond" or (self.agra and self.aligned_pass == "action_cond"):
+            taps["action_cond"] = set()
+        taps[self.head_pass] |= set(self.bridge_sources)
+        if self.agra:
+            taps[self.aligned_pass] |= set(self.agra_layers)
+        return {k: tuple(sorted(v)) for k, v in taps.items()}
+
     def validate(self) -> WAMConfig:
         cls = "WAMConfig"
         self.video.validate()
