@@ -6,12 +6,12 @@ import os
 
 import numpy as np
 import pytest
+from test_data_fixtures import rewrite_episode_parquet
 
 from agra_jax.data.config import DataError, SourceConfig
 from agra_jax.data.pipeline import make_train_iterator
 from agra_jax.data.sources.lerobot import LeRobotSource
 from agra_jax.data.synthetic import action_of, frame_image, write_lerobot, write_video
-from test_data_fixtures import rewrite_episode_parquet
 
 LENGTHS = [6, 7, 5, 6]
 

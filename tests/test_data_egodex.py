@@ -3,12 +3,12 @@
 import h5py
 import numpy as np
 import pytest
+from test_data_fixtures import egodex_pose, write_egodex
 
 from agra_jax.data.config import DataError, SourceConfig
 from agra_jax.data.pipeline import make_train_iterator
 from agra_jax.data.sources.egodex import EgoDexSource, instruction_of
 from agra_jax.data.synthetic import frame_image
-from test_data_fixtures import egodex_pose, write_egodex
 
 N = 8
 TIPS = ("ThumbTip", "IndexFingerTip", "MiddleFingerTip", "RingFingerTip", "LittleFingerTip")

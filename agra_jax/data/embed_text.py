@@ -54,9 +54,9 @@ def _define_flags() -> None:
 
     config_flags.DEFINE_config_file("config", None, "training config (uses its data block)", lock_config=False)
     flags.DEFINE_string("instructions", "", "JSON list of instructions instead of --config")
-    flags.DEFINE_string("model", "", "local Cosmos-Reason1 / Qwen2.5-VL directory", required=True)
+    flags.DEFINE_string("model", None, "local Cosmos-Reason1 / Qwen2.5-VL directory", required=True)
     flags.DEFINE_string("tokenizer", "", "local tokenizer directory (default: --model)")
-    flags.DEFINE_string("out", "", "cache directory", required=True)
+    flags.DEFINE_string("out", None, "cache directory", required=True)
     flags.DEFINE_string("device", "cpu", "torch device")
     flags.DEFINE_string("torch_dtype", "bfloat16", "model dtype")
     flags.DEFINE_string("dtype", "float16", "stored dtype: float16 | float32")
