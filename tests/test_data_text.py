@@ -13,6 +13,8 @@ transformers = pytest.importorskip("transformers")
 
 from agra_jax.data.config import DataError  # noqa: E402
 from agra_jax.data.embed_text import load_encoder  # noqa: E402
+from agra_jax.data.pipeline import instruction_table, make_train_iterator  # noqa: E402
+from agra_jax.data.synthetic import TASKS, write_lerobot  # noqa: E402
 from agra_jax.data.text import encode, load_text_table  # noqa: E402
 
 # Qwen2-VL / Qwen2.5-VL chat template (text parts; vision placeholders as in the released tokenizer)
@@ -90,3 +92,18 @@ def test_cli_cache_and_table(encoder_dir, tmp_path):
     np.testing.assert_allclose(table.astype(np.float32), ref, atol=1e-2)
     with pytest.raises(DataError, match="lacks 1 instruction"):
         load_text_table(str(out), ["pick the red cube", "close the box"])
+    # the pipeline's ids index the table: a LeRobot dataset whose tasks are TASKS
+    root = write_lerobot(str(tmp_path / "ds"), [4, 3])
+    cfg = {
+        "sources": [{"name": "t", "format": "lerobot", "path": root}],
+        "norm": {"state": "identity", "action": "identity"},
+        "image_size": (32, 48),
+        "num_frames": 2,
+        "action_horizon": 2,
+    }
+    full = instruction_table(cfg, str(out))
+    b = next(make_train_iterator(cfg, batch_size_per_process=4, process_index=0, process_count=1, seed=0))
+    for i in range(4):
+        text = TASKS[int(b["episode_index"][i]) % 2]
+        order = ["pick the red cube", "open the drawer"]  # the rows of `table` above
+        np.testing.assert_array_equal(full[b["instruction_id"][i]], table[order.index(text)])

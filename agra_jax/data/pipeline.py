@@ -126,6 +126,13 @@ def instruction_vocab(data_config) -> list[str]:
     return open_mixture(data_config, require_stats=False).vocab
 
 
+def instruction_table(data_config, cache_dir: str) -> np.ndarray:
+    """``instruction_embeddings [num_instructions, L, D]`` whose row ``i`` is ``instruction_id == i``."""
+    from agra_jax.data.text import load_text_table
+
+    return load_text_table(cache_dir, instruction_vocab(data_config))
+
+
 class _MakeWindow(grain.transforms.RandomMap):
     """``(episode position, frame)`` -> sample dict; optional augmentation from grain's per-element rng."""
 

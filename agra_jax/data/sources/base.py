@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import threading
 from collections import OrderedDict
 
 import numpy as np
@@ -87,10 +88,14 @@ class Source(abc.ABC):
         self.frames(pos, np.array([n - 1]))
 
     def low_dim(self, pos: int) -> LowDim:
-        cache = self.__dict__.setdefault("_low_dim_cache", OrderedDict())
-        if pos in cache:
-            cache.move_to_end(pos)
-            return cache[pos]
+        """Validated low-dim data of episode ``pos`` (thread-safe LRU cache; grain reads with threads)."""
+        if "_low_dim_lock" not in self.__dict__:
+            self.__dict__.setdefault("_low_dim_lock", threading.Lock())
+        with self._low_dim_lock:
+            cache = self.__dict__.setdefault("_low_dim_cache", OrderedDict())
+            if pos in cache:
+                cache.move_to_end(pos)
+                return cache[pos]
         data = self._read_low_dim(pos)
         n = self.length(pos)
         if len(data.state) != n or len(data.action) != n or len(data.instruction) != n:
@@ -98,9 +103,10 @@ class Source(abc.ABC):
                 f"{self.describe(pos)}: metadata says {n} frames but state/action/instruction have "
                 f"{len(data.state)}/{len(data.action)}/{len(data.instruction)} rows"
             )
-        cache[pos] = data
-        while len(cache) > self._cache_size:
-            cache.popitem(last=False)
+        with self._low_dim_lock:
+            cache[pos] = data
+            while len(cache) > self._cache_size:
+                cache.popitem(last=False)
         return data
 
     def check(self, pos: int, videos: bool = True) -> None:
@@ -112,4 +118,5 @@ class Source(abc.ABC):
     def __getstate__(self):  # grain pickles sources into its workers: drop the cache
         state = dict(self.__dict__)
         state.pop("_low_dim_cache", None)
+        state.pop("_low_dim_lock", None)
         return state
