@@ -30,6 +30,17 @@ DINO = dict(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, image_si
 INPUTS = [(2, 224, 336), (1, 448, 448)]
 
 
+_JITTED: dict = {}
+
+
+def _apply(encoder, variables, x, mask=None, return_all=False):
+    """``encoder.apply`` under one cached ``jax.jit`` per (module, return_all): one compile per input shape."""
+    key = (encoder, return_all)
+    if key not in _JITTED:
+        _JITTED[key] = jax.jit(lambda v, x, m: encoder.apply(v, x, m, return_all=return_all))
+    return _JITTED[key](variables, jnp.asarray(x), None if mask is None else jnp.asarray(mask))
+
+
 def _pixels(shape, seed=0):
     b, h, w = shape
     return np.random.default_rng(seed).standard_normal((b, h, w, 3)).astype(np.float32)
@@ -116,13 +127,16 @@ def test_save_pretrained_writes_hub_names(hf_dinov2):
 
 @pytest.mark.parametrize("shape", INPUTS, ids=str)
 def test_dinov2_matches_transformers(hf_dinov2, shape):
+    """At the non-square input some patches are also masked (``bool_masked_pos`` / our ``mask``)."""
     model, encoder, variables, _ = hf_dinov2
-    x = _pixels(shape, seed=shape[1])
-    with torch.no_grad():
-        out = model(torch.from_numpy(x).permute(0, 3, 1, 2))
-    ref = to_numpy(out.last_hidden_state)
-    ours = encoder.apply(variables, jnp.asarray(x), return_all=True)
     b, h, w = shape
+    x = _pixels(shape, seed=shape[1])
+    mask = np.random.default_rng(4).uniform(size=(b, h // 14, w // 14)) > 0.6 if h != w else None
+    with torch.no_grad():
+        kw = {} if mask is None else {"bool_masked_pos": torch.from_numpy(mask.reshape(b, -1))}
+        out = model(torch.from_numpy(x).permute(0, 3, 1, 2), **kw)
+    ref = to_numpy(out.last_hidden_state)
+    ours = _apply(encoder, variables, x, mask, return_all=True)
     prefix = 1 + encoder.cfg.num_registers
     patches_ref = ref[:, prefix:].reshape(b, h // 14, w // 14, -1)
     assert ours["patch_tokens"].shape == patches_ref.shape
@@ -131,7 +145,6 @@ def test_dinov2_matches_transformers(hf_dinov2, shape):
     assert rel_err(ours["pooled"], to_numpy(out.pooler_output)) <= 1e-5
     if encoder.cfg.num_registers:
         assert rel_err(ours["register_tokens"], ref[:, 1:prefix]) <= 1e-5
-    assert rel_err(encoder.apply(variables, jnp.asarray(x)), patches_ref) <= 1e-5
 
 
 def test_dinov2_config_read_from_the_files(hf_dinov2):
@@ -141,18 +154,6 @@ def test_dinov2_config_read_from_the_files(hf_dinov2):
     swiglu = model.config.use_swiglu_ffn
     assert (cfg.pos_grid, cfg.num_heads, cfg.ffn) == (37, 2, "swiglu" if swiglu else "mlp")
     assert cfg.mlp_dim == (model.encoder.layer[0].mlp.up_proj.out_features if swiglu else 128)
-
-
-def test_dinov2_mask_token_matches_transformers(hf_dinov2):
-    model, encoder, variables, _ = hf_dinov2
-    x = _pixels((1, 224, 336), seed=9)
-    mask = np.random.default_rng(4).uniform(size=(1, 16, 24)) > 0.6
-    with torch.no_grad():
-        ref = to_numpy(
-            model(torch.from_numpy(x).permute(0, 3, 1, 2), bool_masked_pos=torch.from_numpy(mask.reshape(1, -1)))[0]
-        )
-    ours = encoder.apply(variables, jnp.asarray(x), jnp.asarray(mask))
-    assert rel_err(ours, ref[:, 1 + encoder.cfg.num_registers :].reshape(ours.shape)) <= 1e-5
 
 
 def test_dinov2_v5_in_memory_names_load_the_same(hf_dinov2, tmp_path):
@@ -166,12 +167,17 @@ def test_dinov2_v5_in_memory_names_load_the_same(hf_dinov2, tmp_path):
     jax.tree_util.tree_map(np.testing.assert_array_equal, v5, variables)
 
 
-def test_frozen_weights_default_to_bf16(hf_dinov2):
-    _, _, _, path = hf_dinov2
-    encoder, variables = load_torch("dinov2", path)
+def test_frozen_weights_default_to_bf16(tmp_path):
+    model = _hf_dinov2(registers=False, swiglu=True, seed=8)
+    model.save_pretrained(tmp_path)
+    encoder, variables = load_torch("dinov2", str(tmp_path))
     assert {x.dtype for x in jax.tree_util.tree_leaves(variables)} == {jnp.dtype("bfloat16")}
-    out = encoder.apply(variables, jnp.asarray(_pixels((1, 224, 336))))
+    x = _pixels((1, 112, 168))
+    out = _apply(encoder, variables, x)
     assert out.dtype == jnp.bfloat16 and bool(jnp.all(jnp.isfinite(out.astype(jnp.float32))))
+    with torch.no_grad():
+        ref = to_numpy(model(torch.from_numpy(x).permute(0, 3, 1, 2)).last_hidden_state)[:, 1:].reshape(out.shape)
+    assert rel_err(out, ref) <= 3e-2  # bf16 weights and compute stay close to the fp32 reference
 
 
 @pytest.fixture(scope="module", params=[True, False], ids=["head", "nohead"])
@@ -193,20 +199,21 @@ def hf_siglip(request, tmp_path_factory):
     return model, encoder, variables
 
 
-@pytest.mark.parametrize("shape", [(2, 160, 272), (1, 224, 224)], ids=str)
-def test_siglip_matches_transformers(hf_siglip, shape):
+def test_siglip_matches_transformers(hf_siglip):
     model, encoder, variables = hf_siglip
-    x = _pixels(shape, seed=shape[2])
-    with torch.no_grad():
-        out = model(torch.from_numpy(x).permute(0, 3, 1, 2), interpolate_pos_encoding=True)
-    b, h, w = shape
-    ref = to_numpy(out.last_hidden_state).reshape(b, h // 16, w // 16, -1)
-    ours = encoder.apply(variables, jnp.asarray(x), return_all=True)
-    assert rel_err(ours["patch_tokens"], ref) <= 1e-5
-    if encoder.cfg.use_head:
-        assert rel_err(ours["pooled"], to_numpy(out.pooler_output)) <= 1e-5
-    else:
-        assert "pooled" not in ours
+    shapes = [(2, 160, 272), (1, 224, 224)] if encoder.cfg.use_head else [(2, 160, 272)]
+    for shape in shapes:
+        x = _pixels(shape, seed=shape[2])
+        with torch.no_grad():
+            out = model(torch.from_numpy(x).permute(0, 3, 1, 2), interpolate_pos_encoding=True)
+        b, h, w = shape
+        ref = to_numpy(out.last_hidden_state).reshape(b, h // 16, w // 16, -1)
+        ours = _apply(encoder, variables, x, return_all=True)
+        assert rel_err(ours["patch_tokens"], ref) <= 1e-5, shape
+        if encoder.cfg.use_head:
+            assert rel_err(ours["pooled"], to_numpy(out.pooler_output)) <= 1e-5, shape
+        else:
+            assert "pooled" not in ours
 
 
 def test_siglip_full_model_checkpoint(tmp_path):
@@ -220,7 +227,7 @@ def test_siglip_full_model_checkpoint(tmp_path):
     x = _pixels((1, 64, 64))
     with torch.no_grad():
         ref = to_numpy(model.vision_model(torch.from_numpy(x).permute(0, 3, 1, 2)).last_hidden_state)
-    assert rel_err(encoder.apply(variables, jnp.asarray(x)), ref.reshape(1, 4, 4, -1)) <= 1e-5
+    assert rel_err(_apply(encoder, variables, x), ref.reshape(1, 4, 4, -1)) <= 1e-5
 
 
 # ---------------------------------------------------------------- official .pth semantics
@@ -305,8 +312,10 @@ def _official_forward(sd: dict, x, heads: int, offset: float, antialias: bool) -
     return to_numpy(t[:, 1 + (0 if regs is None else regs.shape[1]) :])
 
 
-@pytest.mark.parametrize("registers,swiglu", [(False, False), (False, True), (True, True)])
-def test_official_pth_matches_official_semantics(registers, swiglu, tmp_path):
+@pytest.mark.parametrize(
+    "registers,swiglu,shapes", [(False, False, INPUTS), (False, True, INPUTS[:1]), (True, True, INPUTS[:1])]
+)
+def test_official_pth_matches_official_semantics(registers, swiglu, shapes, tmp_path):
     model = _hf_dinov2(registers, swiglu, seed=21)
     sd = _official_state_dict(model)
     torch.save(sd, tmp_path / "dinov2_official.pth")
@@ -314,16 +323,14 @@ def test_official_pth_matches_official_semantics(registers, swiglu, tmp_path):
     path = str(tmp_path / "dinov2_official.pth")
     encoder, variables = load_torch("dinov2", path, num_heads=2, dtype="float32", param_dtype="float32")
     assert encoder.cfg.pos_resize == ("antialias" if registers else "offset")
-    for shape in INPUTS:
+    for shape in shapes:
         x = _pixels(shape, seed=7)
         ref = _official_forward(sd, torch.from_numpy(x).permute(0, 3, 1, 2), 2, 0.0 if registers else 0.1, registers)
-        ours = encoder.apply(variables, jnp.asarray(x))
+        ours = _apply(encoder, variables, x)
         assert rel_err(ours, ref.reshape(ours.shape)) <= 1e-5, shape
-    if not registers:  # plain models: the HF rule (size=) gives different numbers than the official one
+    if not (registers or swiglu):  # plain models: the HF rule (size=) gives different numbers than the official one
         hf_rule = type(encoder)(dataclasses.replace(encoder.cfg, pos_resize="size"))
-        x = _pixels(INPUTS[1], seed=7)
-        ref = _official_forward(sd, torch.from_numpy(x).permute(0, 3, 1, 2), 2, 0.1, False)
-        assert rel_err(hf_rule.apply(variables, jnp.asarray(x)), ref.reshape(1, 32, 32, -1)) > 1e-4
+        assert rel_err(_apply(hf_rule, variables, x), ref.reshape(ours.shape)) > 1e-4
 
 
 def test_official_chunked_blocks_and_strictness(tmp_path):

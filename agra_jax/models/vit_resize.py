@@ -7,11 +7,13 @@ axis (:func:`resize_2d`). This reproduces torch rather than ``jax.image.resize``
 
 - ``antialias=False`` (``upsample_bicubic2d`` / ``upsample_bilinear2d``): source coordinate
   ``x = s (i + 0.5) - 0.5``; bicubic uses taps ``floor(x) - 1 .. floor(x) + 2`` clamped to the
-  border, bilinear clamps ``x >= 0`` and uses two taps. Coordinates are computed in float32 as the
-  CPU kernel does.
+  border, bilinear clamps ``x >= 0`` and uses two taps.
 - ``antialias=True`` (``_upsample_bicubic2d_aa`` / ``_upsample_bilinear2d_aa``, PIL-style): filter
   centre ``s (i + 0.5)``, support ``2 max(s, 1)`` (cubic, ``A = -0.5``) or ``max(s, 1)``
   (linear), taps truncated at the borders and renormalised.
+
+Weights are computed in float32 arithmetic as torch's CPU kernels do for float32 input (this matches
+torch's float32 matrices to <= 6e-7; in float64 ours would differ from them by up to 3e-6).
 
 ``scale`` is torch's coordinate scale ``s``: ``n_in / n_out`` for ``size=``; ``1 / scale_factor``
 when ``F.interpolate`` is called with ``scale_factor=`` (as the official DINOv2 +0.1 offset does).
