@@ -184,7 +184,7 @@ class VisionTransformer(nn.Module):
 
         patches = x[:, cfg.num_prefix_tokens :].reshape(b, gh, gw, d)
         if not return_all:
-            if cfg.use_head:  # keep the head's parameters in the tree whatever the caller asks for
+            if cfg.use_head and self.is_initializing():  # create the head's parameters; unused here
                 MAPHead(cfg, name="head")(x)
             return patches
         out = {"patch_tokens": patches}
