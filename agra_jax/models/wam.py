@@ -176,30 +176,29 @@ def compute_loss(
     metrics: dict[str, jax.Array] = {}
     total = jnp.zeros((), F32)
 
+    # The passes share the video-DiT weights and no sample sees another, so they run as one call on
+    # the concatenated batch (one compiled graph, larger matmuls); each pass keeps its own inputs.
+    inputs: dict[str, tuple[jax.Array, jax.Array, jax.Array]] = {}
     if "video" in taps:
         sigma = noise["video_sigma"]
         x_t = jnp.where(condb, x0, flow.interpolate(x0, noise["video_eps"], sigma))
-        out = video.apply(
-            {"params": vparams},
-            x_t,
-            frame_sigma(cfg, sigma, cond),
-            losses.drop_text(text, noise["text_keep"]),
-            condition_mask=cond,
-            taps=taps["video"],
-        )
-        velocity, hidden["video"] = out if taps["video"] else (out, {})
-        metrics["loss_video"] = losses.video_flow_loss(velocity, x0, noise["video_eps"], cond)
-        total = total + cfg.lambda_video * metrics["loss_video"]
+        inputs["video"] = (x_t, frame_sigma(cfg, sigma, cond), losses.drop_text(text, noise["text_keep"]))
     if "action_cond" in taps:
         x_c = jnp.where(condb, x0, noise["cond_eps"].astype(F32))  # sigma = 1: pure noise on future frames
-        _, hidden["action_cond"] = video.apply(
-            {"params": vparams},
-            x_c,
-            frame_sigma(cfg, jnp.ones((b,), F32), cond),
-            text,
-            condition_mask=cond,
-            taps=taps["action_cond"],
-        )
+        inputs["action_cond"] = (x_c, frame_sigma(cfg, jnp.ones((b,), F32), cond), text)
+    names = list(inputs)
+    all_taps = tuple(sorted(set().union(*(taps[n] for n in names))))
+    velocity, tapped = video.apply(
+        {"params": vparams},
+        *(jnp.concatenate([inputs[n][i] for n in names], axis=0) for i in range(3)),
+        condition_mask=jnp.concatenate([cond] * len(names), axis=0),
+        taps=all_taps,
+    )
+    for slot, name in enumerate(names):
+        hidden[name] = {layer: tapped[layer][slot * b : (slot + 1) * b] for layer in taps[name]}
+    if "video" in taps:
+        metrics["loss_video"] = losses.video_flow_loss(velocity[:b], x0, noise["video_eps"], cond)
+        total = total + cfg.lambda_video * metrics["loss_video"]
 
     a = cfg.action
     guidance = Bridge(cfg.bridge, a.num_blocks).apply(
