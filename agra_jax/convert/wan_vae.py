@@ -160,7 +160,7 @@ def infer_config(state_dict: StateDict, fmt: str, source: str = "state dict", **
         temporal_downsample=tuple(temporal),
     )
     kwargs.update(overrides)
-    return VAEConfig(**kwargs).replace()
+    return VAEConfig().replace(**kwargs)
 
 
 def load_wan_vae(path: str, **overrides) -> tuple[WanVAE, dict]:

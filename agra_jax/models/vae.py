@@ -169,7 +169,7 @@ class VAEConfig:
             temporal_downsample=tuple(bool(t) for t in cfg.get("temperal_downsample", (False, True, True))),
         )
         kwargs.update(overrides)
-        return cls(**kwargs).replace()
+        return cls().replace(**kwargs)
 
     def to_diffusers(self) -> dict[str, Any]:
         return {
