@@ -69,8 +69,10 @@ def logical_shardings(abstract_tree, mesh: Mesh, rules=DEFAULT_RULES):
 
 
 def unbox(tree):
-    """Strip ``nn.Partitioned`` boxes, keeping the arrays."""
-    return nn.meta.unbox(tree)
+    """Strip ``nn.Partitioned`` boxes, keeping the raw arrays (no sharding constraint is applied, so this
+    also works eagerly under ``jax.set_mesh``)."""
+    is_box = lambda x: isinstance(x, nn.meta.AxisMetadata)  # noqa: E731
+    return jax.tree_util.tree_map(lambda x: x.value if is_box(x) else x, tree, is_leaf=is_box)
 
 
 def replicated(mesh: Mesh) -> NamedSharding:

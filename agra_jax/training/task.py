@@ -1,0 +1,248 @@
+"""The WAM training task: builds every module from the config, validates the whole config before
+anything compiles, and provides what the loop needs (see :func:`agra_jax.training.loop.train`):
+
+* ``init_params(rng)`` -> boxed trainable params ``{video_dit, bridge, action_dit, agra_projector}``;
+* ``init_frozen()`` -> boxed frozen variables ``{vae, target (AGRA encoder), text (instruction table)}``;
+* ``loss_fn(params, frozen, batch, rng)``: uint8 video -> frozen VAE -> normalised latents; frozen
+  target encoder on the first pixel frame of each latent frame -> AGRA targets; ``instruction_id`` ->
+  text rows; then :func:`agra_jax.models.wam.compute_loss`;
+* ``data_iterator``, ``flops_per_step``, ``load_initial_params``, ``stats``, ``after_training``.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from agra_jax.models import vae as vae_lib
+from agra_jax.models.agra_targets import build_agra_targets, latent_frame_indices
+from agra_jax.models.video_dit_config import ConfigError
+from agra_jax.models.wam import WorldActionModel, _dummy_inputs, compute_loss
+from agra_jax.models.wam_config import WAMConfig, variant
+from agra_jax.training import flops as flops_lib
+from agra_jax.training.optim import trainable_groups
+from agra_jax.training.targets import TargetSpec, segmentation_targets
+
+log = logging.getLogger("agra_jax.train")
+
+
+def _sub(value: str, workdir: str) -> str:
+    return value.replace("{workdir}", workdir) if isinstance(value, str) else value
+
+
+def wam_config_from(config) -> WAMConfig:
+    """The WAMConfig of ``config.model`` (variant + the exposed overrides)."""
+    m = config.model
+    base = variant(m.variant, m.preset)
+    video = base.video.replace(
+        dtype=m.video_dtype, remat=m.video_remat, attention_impl=m.attention_impl, qk_norm_eps=m.qk_norm_eps
+    )
+    action = base.action.replace(
+        dtype=m.head_dtype,
+        remat=m.head_remat,
+        attention_impl=m.attention_impl,
+        action_horizon=m.action_horizon,
+        max_state_dim=m.max_state_dim,
+        max_action_dim=m.max_action_dim,
+        num_embodiments=m.num_embodiments,
+    )
+    bridge = base.bridge.replace(dtype=m.head_dtype, remat=m.head_remat, attention_impl=m.attention_impl)
+    overrides: dict[str, Any] = dict(
+        video=video,
+        action=action,
+        bridge=bridge,
+        lambda_video=m.lambda_video,
+        lambda_action=m.lambda_action,
+        lambda_agra=m.lambda_agra,
+        text_dropout=m.text_dropout,
+    )
+    if base.agra and config.target.kind in ("dinov2", "siglip") and base.target_encoder != config.target.kind:
+        raise ConfigError(
+            f"model.variant={m.variant!r} aligns to {base.target_encoder!r} but target.kind={config.target.kind!r}"
+        )
+    return base.replace(**overrides)
+
+
+class WAMTask:
+    """Everything the training loop needs for the world action model (see the module docstring)."""
+
+    def __init__(self, config, workdir: str):
+        from agra_jax.data.config import DataConfig
+
+        self.config, self.workdir = config, workdir
+        self.toyworld = "toyworld" in config and config.toyworld.enabled
+        if self.toyworld:
+            from agra_jax.toyworld.demo import prepare_toyworld_data
+
+            prepare_toyworld_data(config, workdir)
+        data = config.data.to_dict()
+        data["stats_path"] = _sub(data["stats_path"], workdir)
+        data["sources"] = [dict(s, path=_sub(s["path"], workdir)) for s in data["sources"]]
+        if not data["sources"]:
+            raise ConfigError("data.sources is empty: give at least one dataset (see configs/real.py)")
+        self.data_config = DataConfig.from_any(data)
+        self.cfg = wam_config_from(config)
+        self.stage = config.train.stage
+        self.groups = trainable_groups(self.stage, self.cfg.freeze_backbone)
+        self.freeze_backbone = self.cfg.freeze_backbone
+        self.vae_cfg = vae_lib.vae_config(config.vae.preset, param_dtype=config.vae.dtype, dtype=config.vae.dtype)
+        self.target = TargetSpec.from_config(config.target, self.cfg) if self.cfg.agra else None
+        self._check_shapes()
+        self.stats = self._policy_assets()
+        self.instructions = self.stats["instructions"]
+        self.model = WorldActionModel(self.cfg)
+
+    def _policy_assets(self) -> dict:
+        """What inference needs besides weights: vocabulary, shapes and per-embodiment normalisation."""
+        from agra_jax.data.normalize import load_stats
+        from agra_jax.data.pipeline import open_mixture
+        from agra_jax.policy import ASSETS_FORMAT
+
+        mix = open_mixture(self.data_config)
+        embodiments = []
+        for i, (src, norm) in enumerate(zip(mix.sources, mix.normalizers, strict=True)):
+            embodiments.append(
+                {
+                    "name": self.data_config.sources[i].name,
+                    "embodiment_id": self.data_config.embodiment_id(i),
+                    "state_dim": src.state_dim,
+                    "action_dim": src.action_dim,
+                    "state_offset": norm.offset["state"].tolist(),
+                    "state_scale": norm.scale["state"].tolist(),
+                    "state_clip": norm.clip["state"].tolist(),
+                    "action_offset": norm.offset["action"].tolist(),
+                    "action_scale": norm.scale["action"].tolist(),
+                }
+            )
+        bad = [e["embodiment_id"] for e in embodiments if not 0 <= e["embodiment_id"] < self.cfg.action.num_embodiments]
+        if bad:
+            raise ConfigError(
+                f"embodiment ids {bad} out of range for model.num_embodiments={self.cfg.action.num_embodiments}"
+            )
+        return {
+            "format": ASSETS_FORMAT,
+            "instructions": list(mix.vocab),
+            "image_size": list(self.data_config.image_size),
+            "num_frames": self.data_config.num_frames,
+            "latent_grid": list(self.latent_grid),
+            "embodiments": embodiments,
+            "stats": load_stats(self.data_config.stats_path) if self.data_config.stats_path else {},
+        }
+
+    # ---------------------------------------------------------------- validation
+    def _check_shapes(self) -> None:
+        d, m, a = self.data_config, self.config.model, self.cfg.action
+        if d.action_horizon != a.action_horizon:
+            raise ConfigError(f"data.action_horizon={d.action_horizon} != model.action_horizon={a.action_horizon}")
+        h, w = d.image_size
+        f = self.vae_cfg.spatial_compression * self.cfg.video.patch_size[1]
+        if h % f or w % f:
+            raise ConfigError(f"data.image_size={tuple(d.image_size)} must be multiples of {f} (VAE x patch)")
+        latent = self.vae_cfg.latent_shape((1, d.num_frames, h, w, 3))
+        self.latent_grid = tuple(latent[1:4])
+        self.cfg.video.validate_input((1, *self.latent_grid, self.cfg.video.latent_channels))
+        if self.latent_grid[0] <= self.cfg.num_condition_frames:
+            raise ConfigError(f"data.num_frames={d.num_frames} gives no future latent frame to predict")
+        if d.max_state_dim and d.max_state_dim > a.max_state_dim:
+            raise ConfigError(f"data.max_state_dim={d.max_state_dim} > model.max_state_dim={a.max_state_dim}")
+        if d.max_action_dim and d.max_action_dim > a.max_action_dim:
+            raise ConfigError(f"data.max_action_dim={d.max_action_dim} > model.max_action_dim={a.max_action_dim}")
+        text_w = self.cfg.video.text_in_dim if self.cfg.video.use_crossattn_projection else self.cfg.video.text_dim
+        if self.config.text.dim != text_w:
+            raise ConfigError(f"text.dim={self.config.text.dim} != the video DiT's text input width {text_w}")
+        if self.config.train.stage == "video_only" and m.lambda_video <= 0:
+            raise ConfigError("train.stage='video_only' with model.lambda_video=0 has nothing to learn")
+
+    # ---------------------------------------------------------------- parameters
+    def init_params(self, rng: jax.Array) -> dict:
+        grid = tuple(g // p for g, p in zip(self.latent_grid, self.cfg.video.patch_size, strict=True))
+        return self.model.init(rng, *_dummy_inputs(self.cfg, grid, 4))["params"]
+
+    def init_frozen(self) -> dict:
+        from agra_jax.training.frozen import init_frozen
+
+        return init_frozen(self)
+
+    def load_initial_params(self, state):
+        from agra_jax.training.frozen import load_initial_params
+
+        return load_initial_params(self, state)
+
+    # ---------------------------------------------------------------- the loss
+    def model_inputs(self, frozen: dict, batch: dict) -> dict:
+        """uint8 video etc. -> the :func:`compute_loss` batch (latents, text, agra_target, ...)."""
+        video = batch["video"]
+        pixels = video.astype(jnp.float32) / 127.5 - 1.0
+        vae = vae_lib.WanVAE(self.vae_cfg)
+        latents = vae_lib.normalize(vae.apply({"params": frozen["vae"]}, pixels, method="encode"))
+        inputs = {
+            "latents": jax.lax.stop_gradient(latents),
+            "text": jnp.take(frozen["text"], batch["instruction_id"], axis=0).astype(jnp.float32),
+            **{k: batch[k] for k in ("state", "state_mask", "actions", "action_mask", "embodiment_id")},
+        }
+        if self.target is not None:
+            grid = latents.shape[2] // self.cfg.video.patch_size[1], latents.shape[3] // self.cfg.video.patch_size[2]
+            if self.target.kind == "segmentation":
+                inputs["agra_target"] = segmentation_targets(batch["target_classes"], self.target.dim, grid)
+            else:
+                encoder = self.target.module()
+                inputs["agra_target"] = build_agra_targets(
+                    encoder, {"params": frozen["target"]}, video, token_grid=grid
+                )
+        return inputs
+
+    def loss_fn(self, params, frozen, batch, rng):
+        return compute_loss(self.cfg, params, self.model_inputs(frozen, batch), rng)
+
+    # ---------------------------------------------------------------- data
+    def data_iterator(self, local_batch: int, process_index: int, process_count: int):
+        from agra_jax.data.pipeline import make_train_iterator
+
+        it = make_train_iterator(
+            self.data_config,
+            batch_size_per_process=local_batch,
+            process_index=process_index,
+            process_count=process_count,
+            seed=self.config.train.seed,
+        )
+        if self.target is not None and self.target.kind == "segmentation":
+            from agra_jax.training.targets import SegmentationIterator
+
+            frames = latent_frame_indices(self.data_config.num_frames) * self.data_config.frame_stride
+            return SegmentationIterator(it, self.data_config, frames)
+        return it
+
+    # ---------------------------------------------------------------- accounting
+    def flops_per_step(self, global_batch: int) -> float:
+        cfg, a, b = self.cfg, self.cfg.action, self.cfg.bridge
+        t, h, w = self.latent_grid
+        text_len = self.config.text.max_tokens
+        video_fwd = flops_lib.video_dit_forward(cfg.video, (t, h, w), text_len)
+        passes = 1 + (cfg.head_pass == "action_cond")
+        video_mult = 3 if self.groups["video"] else 1
+        n_tokens = t * (h // cfg.video.patch_size[1]) * (w // cfg.video.patch_size[2])
+        bridge_layer = flops_lib.transformer_layer(n_tokens, b.width, b.width * b.ff_mult)
+        bridge = len(cfg.bridge_sources) * b.num_layers * bridge_layer
+        n_action = 1 + a.num_future_tokens + a.action_horizon
+        head_layer = flops_lib.transformer_layer(
+            n_action, a.hidden_size, a.hidden_size * a.ff_mult, n_ctx=n_tokens, d_ctx=a.cross_attention_dim
+        )
+        head = a.num_blocks * head_layer
+        action_mult = 3 if self.groups["action"] else 1
+        per_sample = video_fwd * passes * video_mult + (bridge + head) * action_mult
+        if self.target is not None and self.target.kind != "segmentation":
+            per_sample += self.target.forward_flops(t)
+        return float(per_sample * global_batch)
+
+    def after_training(self, last: dict) -> None:
+        if self.toyworld:
+            from agra_jax.toyworld.demo import evaluate_demo
+
+            evaluate_demo(self.config, self.workdir)
+
+
+def build_task(config, workdir: str) -> WAMTask:
+    return WAMTask(config, workdir)

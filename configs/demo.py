@@ -1,0 +1,66 @@
+"""CPU demo on the embedded toy world (no downloads): generates a LeRobot v2.1 toy-world dataset into
+the workdir, trains a tiny WAM with AGRA (segmentation target by default), checkpoints, then
+evaluates closed loop per split and writes rollout PNGs.
+
+    python -m agra_jax.train --config=configs/demo.py --workdir=/tmp/agra_demo
+    python -m agra_jax.train --config=configs/demo.py:variant=wam --workdir=/tmp/agra_demo_wam
+Args after ``:``: ``variant`` (paper variant), ``target`` (segmentation | dinov2: random-init tiny DINOv2).
+"""
+
+from configs.common import base_config, parse_arg
+
+
+def get_config(arg: str | None = None):
+    args = parse_arg(arg, {"variant": "paper variant", "target": "segmentation | dinov2"})
+    c = base_config()
+    c.name = "demo"
+    c.model.preset = "tiny"
+    c.model.variant = args.get("variant", "agra_l8")
+    c.model.video_dtype = "float32"  # CPU: fp32 is faster than emulated bf16
+    c.model.head_dtype = "float32"
+    c.model.video_remat = "none"
+    c.model.attention_impl = "xla"
+    c.model.action_horizon = 16
+    c.model.max_state_dim = 4
+    c.model.max_action_dim = 3
+    c.model.num_embodiments = 2
+    c.model.lambda_agra = 0.1
+    c.vae.preset = "tiny"
+    c.vae.dtype = "float32"
+    c.target.kind = args.get("target", "segmentation")
+    c.target.size = "tiny"
+    c.target.image_size = 64
+    c.target.dtype = "float32"
+    c.text.kind = "hashed"
+    c.text.max_tokens = 12
+    c.text.dim = 48  # the tiny video DiT's text_in_dim
+    c.data.sources = [{"name": "toyworld", "format": "lerobot", "path": "{workdir}/data/toyworld_id"}]
+    c.data.num_frames = 9
+    c.data.frame_stride = 1
+    c.data.action_horizon = 16
+    c.data.image_size = (64, 96)
+    c.data.stats_path = "{workdir}/stats.json"
+    c.data.num_workers = 0
+    c.train.stage = "joint"
+    c.train.num_steps = 600
+    c.train.batch_size = 16
+    c.train.log_every = 20
+    c.train.checkpoint_every = 200
+    c.train.keep_period = 0
+    c.optim.video_lr = 1e-3
+    c.optim.action_lr = 1e-3
+    c.optim.weight_decay_video = 0.0
+    c.optim.weight_decay_action = 0.0
+    c.mesh.fsdp = 1
+    c.toyworld = dict(
+        enabled=True,
+        train_split="id",
+        episodes=200,
+        data_seed=0,
+        eval_splits=("id", "semantic", "instance", "attribute"),
+        eval_episodes=20,
+        eval_seed=1000,
+        execute_steps=8,
+    )
+    c.lock()
+    return c
