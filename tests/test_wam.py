@@ -1,0 +1,180 @@
+"""World action model: every paper variant runs loss + grad, the variants' structural promises
+(no AGRA parameters, frozen backbone, single-tap bridge, which pass feeds what) and overfitting one
+fixed tiny batch with a jitted Adam step."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from agra_jax.models.bridge import Bridge
+from agra_jax.models.video_dit_config import ConfigError
+from agra_jax.models.wam import abstract_params, compute_loss, draw_noise
+from agra_jax.models.wam_config import VARIANTS, variant, wam_config
+
+# Tests compile many small graphs; LLVM's expensive passes dominate and buy nothing at this size.
+FAST = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+B, T, H, W = 2, 3, 6, 10
+
+
+def fast_jit(fn, *args, **kw):
+    return jax.jit(fn, **kw).lower(*args).compile(FAST)
+
+
+def random_params(cfg, seed=0):
+    """Random parameters with the model's exact tree (from ``jax.eval_shape`` of the init)."""
+    g = np.random.default_rng(seed)
+
+    def fill(path, leaf):
+        base = 1.0 if getattr(path[-1], "key", "") == "scale" else 0.0
+        return jnp.asarray(base + 0.05 * g.standard_normal(leaf.shape), jnp.float32)
+
+    return jax.tree_util.tree_map_with_path(fill, abstract_params(cfg))
+
+
+def make_batch(cfg, seed=0):
+    g = np.random.default_rng(seed)
+    k = cfg.action.action_horizon
+    return {
+        "latents": g.standard_normal((B, T, H, W, 16)).astype(np.float32),
+        "text": g.standard_normal((B, 7, cfg.video.text_in_dim)).astype(np.float32),
+        "agra_target": g.standard_normal((B, T, H // 2, W // 2, cfg.target_dim)).astype(np.float32),
+        "state": g.standard_normal((B, 5)).astype(np.float32),
+        "state_mask": np.ones((B, 5), np.float32),
+        "actions": g.uniform(-1, 1, (B, k, 4)).astype(np.float32),
+        "action_mask": np.ones((B, k, 4), np.float32),
+        "embodiment_id": np.array([1, 2], np.int32),
+    }
+
+
+def _norm(tree) -> float:
+    return float(sum(jnp.sum(jnp.square(x)) for x in jax.tree_util.tree_leaves(tree)) ** 0.5)
+
+
+_RESULTS: dict = {}  # identical configs (agra_l8 == agra_action_cond_pass) compile once
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(VARIANTS))
+def test_variant_loss_and_grad(name):
+    cfg = variant(name, "tiny")
+    params = random_params(cfg)
+    assert ("agra_projector" in params) == cfg.agra
+    batch = make_batch(cfg)
+    if cfg not in _RESULTS:
+        fn = jax.value_and_grad(lambda p: compute_loss(cfg, p, batch, jax.random.PRNGKey(0)), has_aux=True)
+        _RESULTS[cfg] = fast_jit(fn, params)(params)
+    (total, metrics), grads = _RESULTS[cfg]
+    assert set(grads) == set(params)
+    assert ("loss_agra" in metrics) == cfg.agra
+    expected = cfg.lambda_video * metrics["loss_video"] + cfg.lambda_action * metrics["loss_action"]
+    if cfg.agra:
+        expected = expected + cfg.lambda_agra * metrics["loss_agra"]
+    np.testing.assert_allclose(total, expected, rtol=1e-6)
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(grads))
+    for group in ("bridge", "action_dit") + (("agra_projector",) if cfg.agra else ()):
+        assert _norm(grads[group]) > 0, group
+    if cfg.freeze_backbone:
+        assert all(not bool(jnp.any(x)) for x in jax.tree_util.tree_leaves(grads["video_dit"]))
+    else:
+        assert _norm(grads["video_dit"]) > 0
+
+
+def test_variant_switches():
+    assert variant("agra_l8") == variant("agra_action_cond_pass")
+    assert variant("agra_l8").agra_layers == (8,) and variant("agra_l15").agra_layers == (15,)
+    assert variant("agra_l4_8_12").agra_layers == (4, 8, 12)
+    assert variant("agra_siglip_l8").target_encoder == "siglip" and variant("agra_siglip_l8").target_dim == 1152
+    assert wam_config("real").bridge_layers == (0, 4, 8, 12, 15, 19, 23, 27)
+    assert not variant("wam").agra and not variant("freeze_backbone").agra
+    assert variant("freeze_backbone").freeze_backbone
+    # which pass feeds the head and which one is aligned
+    assert variant("agra_l8").pass_taps() == {"video": (), "action_cond": (0, 4, 8, 12, 15, 19, 23, 27)}
+    assert variant("agra_video_pass").pass_taps() == {"video": (8,), "action_cond": (0, 4, 8, 12, 15, 19, 23, 27)}
+    assert variant("shared_denoising_pass").pass_taps() == {"video": (0, 4, 8, 12, 15, 19, 23, 27)}
+    assert variant("agra_bridge_l8").pass_taps() == {"video": (), "action_cond": (8,)}
+    assert variant("agra_bridge_l8").bridge_layers == (8,) * 8
+    # the tiny preset maps the paper's layers onto its 8-layer video DiT
+    assert variant("agra_l4_8_12", "tiny").agra_layers == (1, 2, 3)
+    # a video-only step: no video loss weight and nothing else needs the denoising pass
+    assert variant("wam", lambda_video=0.0).pass_taps() == {"action_cond": (0, 4, 8, 12, 15, 19, 23, 27)}
+
+
+def test_bridge_l8_feeds_one_tap_to_every_block():
+    cfg = variant("agra_bridge_l8", "tiny")
+    bridge = Bridge(cfg.bridge, cfg.action.num_blocks)
+    params = random_params(cfg)["bridge"]
+    x = jnp.asarray(np.random.default_rng(0).standard_normal((1, B, 15, cfg.bridge.width)), jnp.float32)
+    g = bridge.apply({"params": params}, x)
+    assert g.shape == (cfg.action.num_blocks, B, 15, cfg.bridge.width)
+    assert all(bool(jnp.array_equal(g[0], g[j])) for j in range(1, cfg.action.num_blocks))
+    assert params["proj"]["norm"]["scale"].shape == (cfg.bridge.width,)  # one Proj, not one per block
+    with pytest.raises(ValueError, match="single mode"):
+        bridge.apply({"params": params}, jnp.concatenate([x, x]))
+
+
+def test_config_errors_name_the_field():
+    tiny = wam_config("tiny")
+    with pytest.raises(ConfigError, match=r"bridge\.width"):
+        tiny.replace(bridge=tiny.bridge.replace(width=24, head_dim=12))
+    with pytest.raises(ConfigError, match="agra_layers"):
+        tiny.replace(agra_layers=(9,))
+    with pytest.raises(ConfigError, match="WAMConfig.agra"):
+        tiny.replace(freeze_backbone=True)
+    with pytest.raises(ConfigError, match=r"bridge\.taps"):
+        tiny.replace(bridge=tiny.bridge.replace(taps=(0, 1)))
+    with pytest.raises(ConfigError, match="head_pass"):
+        tiny.replace(head_pass="both")
+    with pytest.raises(ConfigError, match="unknown"):
+        variant("agra_l9")
+    with pytest.raises(ConfigError, match="no field"):
+        tiny.replace(lambda_act=2.0)
+    assert type(tiny).from_dict(tiny.to_dict()) == tiny
+
+
+def test_missing_agra_target_and_oversized_dims_fail_clearly():
+    cfg = wam_config("tiny")
+    params = random_params(cfg)
+    batch = make_batch(cfg)
+    with pytest.raises(ValueError, match="agra_target"):
+        jax.eval_shape(
+            lambda p: compute_loss(
+                cfg, p, {k: v for k, v in batch.items() if k != "agra_target"}, jax.random.PRNGKey(0)
+            ),
+            params,
+        )
+    batch["actions"] = np.zeros((B, cfg.action.action_horizon, 9), np.float32)
+    with pytest.raises(ValueError, match="batch\\['actions'\\]"):
+        jax.eval_shape(lambda p: compute_loss(cfg, p, batch, jax.random.PRNGKey(0)), params)
+
+
+def test_overfits_one_fixed_batch():
+    """Fixed batch and fixed noise: the jitted Adam step drives the total loss down by >= 90 %."""
+    cfg = variant("agra_l8", "tiny")
+    params = random_params(cfg, seed=1)
+    batch = make_batch(cfg, seed=1)
+    noise = draw_noise(cfg, jax.random.PRNGKey(0), batch)
+    opt = optax.adam(3e-3)
+
+    def step(p, state):
+        (_, m), grads = jax.value_and_grad(
+            lambda q: compute_loss(cfg, q, batch, jax.random.PRNGKey(1), noise), has_aux=True
+        )(p)
+        updates, state = opt.update(grads, state, p)
+        return optax.apply_updates(p, updates), state, m
+
+    state = opt.init(params)
+    step = fast_jit(step, params, state, donate_argnums=(0, 1))
+    history = []
+    for _ in range(120):
+        params, state, metrics = step(params, state)
+        history.append({k: float(v) for k, v in metrics.items()})
+    first, last = history[0], history[-1]
+    print(f"overfit: loss {first['loss']:.4f} -> {last['loss']:.4f}")
+    assert last["loss"] <= 0.1 * first["loss"]
+    assert last["loss_action"] <= 0.1 * first["loss_action"]
+    assert last["loss_video"] <= 0.1 * first["loss_video"]
+    assert last["loss_agra"] < first["loss_agra"] - 0.5
