@@ -160,3 +160,19 @@ def test_full_size_parameter_counts():
     assert blocks["attn1"]["to_q"]["kernel"].shape == (8, 1024, 1024)
     assert shapes["action_dit"]["cross_kv"]["to_k"]["kernel"].shape == (8, 2048, 1024)
     assert shapes["bridge"]["proj"]["blocks"]["block"]["to_q"]["kernel"].shape == (4, 2048, 2048)
+
+
+def test_bf16_compute_stays_close_and_differentiable(action_pair):
+    _, _, params = action_pair
+    inputs = _action_inputs(CFG, seed=3)
+    ref = ActionDiT(CFG).apply({"params": params}, *inputs)
+    module = ActionDiT(CFG.replace(dtype="bfloat16", remat="full"))
+
+    def loss(p):
+        out = module.apply({"params": p}, *inputs)
+        return jnp.mean(out.astype(jnp.float32) ** 2), out
+
+    (_, out), grads = jax.jit(jax.value_and_grad(loss, has_aux=True)).lower(params).compile(FAST)(params)
+    assert out.dtype == jnp.float32  # the decoder output is returned in fp32
+    assert rel_err(out, ref) < 5e-2
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(grads))

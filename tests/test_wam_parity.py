@@ -20,6 +20,7 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("diffusers")
 
 B, T, H, W, L, DS, DA = 2, 3, 6, 10, 7, 5, 4  # non-square latent grid, padded state / action dims
+FAST = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}  # compile time
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -58,7 +59,7 @@ def _batch(cfg, seed=0):
 
 
 def _torch_batch(batch):
-    out = {k: torch.from_numpy(np.asarray(v)) for k, v in batch.items()}
+    out = {k: torch.from_numpy(np.array(v)) for k, v in batch.items()}
     out["embodiment_id"] = out["embodiment_id"].long()
     return out
 
@@ -82,24 +83,25 @@ def test_loss_and_gradient_parity():
     params = jax.tree_util.tree_map(jnp.asarray, torch_to_params(model.state_dict(), cfg))
     assert set(params) == {"video_dit", "bridge", "action_dit", "agra_projector"}
     batch = _batch(cfg)
-    noise = {k: np.asarray(v) for k, v in draw_noise(cfg, jax.random.PRNGKey(3), batch).items()}
+    noise = {k: np.array(v) for k, v in draw_noise(cfg, jax.random.PRNGKey(3), batch).items()}
     noise["text_keep"] = np.array([1.0, 0.0], np.float32)  # exercise the text dropout path
 
-    grad_fn = jax.jit(
-        jax.value_and_grad(lambda p: compute_loss(cfg, p, batch, jax.random.PRNGKey(0), noise), has_aux=True)
-    )
-    (total, metrics), grads = grad_fn(params)
+    grad_fn = jax.value_and_grad(lambda p: compute_loss(cfg, p, batch, jax.random.PRNGKey(0), noise), has_aux=True)
+    (total, metrics), grads = jax.jit(grad_fn).lower(params).compile(FAST)(params)
 
     ref_total, ref_metrics = model.compute_loss(_torch_batch(batch), {k: torch.from_numpy(v) for k, v in noise.items()})
     ref_total.backward()
     ref_grads = torch_to_params({k: p.grad for k, p in model.named_parameters()}, cfg, source="torch grads")
 
-    assert rel_err(total, to_numpy(ref_total)) <= 1e-5
-    for term in ("loss_video", "loss_action", "loss_agra"):
-        assert rel_err(metrics[term], to_numpy(ref_metrics[term])) <= 1e-5, term
+    errors = {"loss": rel_err(total, to_numpy(ref_total))}
+    errors.update(
+        {t: rel_err(metrics[t], to_numpy(ref_metrics[t])) for t in ("loss_video", "loss_action", "loss_agra")}
+    )
+    grad_errors = {group: _group_rel_err(grads[group], ref_grads[group]) for group in params}
+    print(f"\nloss rel err {errors}\ngrad rel err {grad_errors}")
+    assert max(errors.values()) <= 1e-5, errors
+    assert max(grad_errors.values()) <= 1e-4, grad_errors
     for group in params:
-        err = _group_rel_err(grads[group], ref_grads[group])
-        assert err <= 1e-4, (group, err)
         assert _group_rel_err(grads[group], jax.tree_util.tree_map(np.zeros_like, ref_grads[group])) > 0
 
 
@@ -112,12 +114,13 @@ def test_sampler_parity():
     action_noise = g.standard_normal((B, cfg.action.action_horizon, cfg.action.max_action_dim)).astype(np.float32)
     video_noise = g.standard_normal((B, T - 1, H, W, 16)).astype(np.float32)
     args = (batch["latents"][:, :1], batch["text"], batch["state"], batch["embodiment_id"])
-    sample = jax.jit(
-        lambda p: sample_actions(
+
+    def sample(p):
+        return sample_actions(
             cfg, p, *args, action_noise=action_noise, video_noise=video_noise, state_mask=batch["state_mask"]
         )
-    )
-    ours = sample(params)
+
+    ours = jax.jit(sample).lower(params).compile(FAST)(params)
     tb = _torch_batch(batch)
     ref = model.sample_actions(
         tb["latents"][:, :1],
@@ -129,7 +132,9 @@ def test_sampler_parity():
         state_mask=tb["state_mask"],
     )
     assert ours.shape == (B, cfg.action.action_horizon, cfg.action.max_action_dim)
-    assert rel_err(ours, to_numpy(ref)) <= 1e-5
+    err = rel_err(ours, to_numpy(ref))
+    print(f"\nsampler rel err {err:.2e}")
+    assert err <= 1e-5
     assert rel_err(ours, action_noise) > 1e-2  # the 4 Euler steps moved the noise
 
 
