@@ -178,3 +178,38 @@ def test_overfits_one_fixed_batch():
     assert last["loss_action"] <= 0.1 * first["loss_action"]
     assert last["loss_video"] <= 0.1 * first["loss_video"]
     assert last["loss_agra"] < first["loss_agra"] - 0.5
+
+
+@pytest.mark.parametrize("preset", ["real", "sim"])
+def test_full_size_loss_and_sampler_trace(preset):
+    """The paper-size model traces end to end (abstract shapes only, nothing allocated): 17 frames at
+    192x336 -> 5 latent frames of 24x42, Cosmos-Reason1 text [512, 100352], DINOv2-L targets."""
+    cfg = wam_config(preset)
+    params = abstract_params(cfg)
+    k = cfg.action.action_horizon
+    sds = jax.ShapeDtypeStruct
+    batch = {
+        "latents": sds((1, 5, 24, 42, 16), jnp.float32),
+        "text": sds((1, 512, cfg.video.text_in_dim), jnp.bfloat16),
+        "agra_target": sds((1, 5, 12, 21, cfg.target_dim), jnp.float32),
+        "state": sds((1, 29), jnp.float32),
+        "state_mask": sds((1, 29), jnp.float32),
+        "actions": sds((1, k, 29), jnp.float32),
+        "action_mask": sds((1, k, 29), jnp.float32),
+        "embodiment_id": sds((1,), jnp.int32),
+    }
+    total, metrics = jax.eval_shape(lambda p, b: compute_loss(cfg, p, b, jax.random.PRNGKey(0)), params, batch)
+    assert total.shape == () and set(metrics) == {"loss", "loss_video", "loss_action", "loss_agra"}
+    from agra_jax.models.wam import sample_actions
+
+    actions = jax.eval_shape(
+        lambda p, o, t, s, e: sample_actions(
+            cfg, p, o, t, s, e, action_noise=jnp.zeros((1, k, 32)), video_noise=jnp.zeros((1, 4, 24, 42, 16))
+        ),
+        params,
+        sds((1, 1, 24, 42, 16), jnp.float32),
+        batch["text"],
+        batch["state"],
+        batch["embodiment_id"],
+    )
+    assert actions.shape == (1, k, cfg.action.max_action_dim)

@@ -330,7 +330,12 @@ def _tiny() -> WAMConfig:
     )
 
 
-PRESETS = {"real": _real, "tiny": _tiny}
+def _sim() -> WAMConfig:
+    """RoboCasa GR1 (29-DoF state and action, padded to 64 / 32): K = 16."""
+    return WAMConfig(action=ActionDiTConfig(action_horizon=16))
+
+
+PRESETS = {"real": _real, "sim": _sim, "tiny": _tiny}
 
 # Paper variants (appendix B ablations + AGRA layer / target / bridge studies), paper layer indices.
 VARIANTS: dict[str, dict[str, Any]] = {
