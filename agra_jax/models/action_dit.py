@@ -22,6 +22,10 @@ Public methods (``apply(..., method=...)``)::
 ``state [B, max_state_dim]``, ``noisy_actions [B, K, max_action_dim]``, ``tau [B]`` (1 = noise),
 ``embodiment_id int [B]``; returns the velocity ``[B, K, max_action_dim]`` (fp32). The cross-attention
 K/V of every block depend only on the guidance, so the sampler computes them once.
+
+Diagnostics: applied with ``mutable=["intermediates"]``, ``velocity`` also returns each block's
+cross-attention probabilities ``intermediates["blocks"]["block"]["attn2"]["attention"] = ([N, B, H, Nq, Nv],)``
+(``Nq = 1 + F + K`` queries in the token order above); without it nothing extra is computed.
 """
 
 from __future__ import annotations
@@ -147,6 +151,9 @@ class _CrossAttention(nn.Module):
         cfg, dtype = self.cfg, jnp.dtype(self.cfg.dtype)
         d = cfg.hidden_size
         q = _heads(dense(d, "to_q", ("embed", "heads"), dtype=dtype, use_bias=True)(x), cfg.num_heads, cfg.head_dim)
+        if self.is_mutable_collection("intermediates"):  # diagnostics only: the softmax probabilities
+            logits = jnp.einsum("bqhd,bkhd->bhqk", q.astype(F32), k.astype(F32)) / math.sqrt(cfg.head_dim)
+            self.sow("intermediates", "attention", jax.nn.softmax(logits, axis=-1))
         out = attention(q, k.astype(dtype), v.astype(dtype), implementation=cfg.attention_impl)
         out = out.reshape(x.shape[0], x.shape[1], d)
         return dense(d, "to_out", ("heads", "embed"), dtype=dtype, use_bias=True)(out)
@@ -206,7 +213,7 @@ class _CrossKV(nn.Module):
 def _scan(module, cfg: ActionDiTConfig, in_axes):
     return nn.scan(
         module,
-        variable_axes={"params": 0},
+        variable_axes={"params": 0, "intermediates": 0},
         split_rngs={"params": True},
         in_axes=in_axes,
         length=cfg.num_blocks,
