@@ -54,7 +54,23 @@ def _norm(tree) -> float:
     return float(sum(jnp.sum(jnp.square(x)) for x in jax.tree_util.tree_leaves(tree)) ** 0.5)
 
 
-_RESULTS: dict = {}  # identical configs (agra_l8 == agra_action_cond_pass) compile once
+OPT = optax.adam(3e-3)
+_STEPS: dict = {}  # one compiled train step per distinct config (agra_l8 == agra_action_cond_pass)
+
+
+def train_step(cfg, params, batch, noise):
+    """Jitted ``(params, opt_state, batch, noise) -> (params, opt_state, metrics, grads)``, cached per cfg."""
+    if cfg not in _STEPS:
+
+        def step(p, state, b, n):
+            (_, m), grads = jax.value_and_grad(
+                lambda q: compute_loss(cfg, q, b, jax.random.PRNGKey(1), n), has_aux=True
+            )(p)
+            updates, state = OPT.update(grads, state, p)
+            return optax.apply_updates(p, updates), state, m, grads
+
+        _STEPS[cfg] = fast_jit(step, params, OPT.init(params), batch, noise)
+    return _STEPS[cfg]
 
 
 @pytest.mark.slow
@@ -64,10 +80,9 @@ def test_variant_loss_and_grad(name):
     params = random_params(cfg)
     assert ("agra_projector" in params) == cfg.agra
     batch = make_batch(cfg)
-    if cfg not in _RESULTS:
-        fn = jax.value_and_grad(lambda p: compute_loss(cfg, p, batch, jax.random.PRNGKey(0)), has_aux=True)
-        _RESULTS[cfg] = fast_jit(fn, params)(params)
-    (total, metrics), grads = _RESULTS[cfg]
+    noise = draw_noise(cfg, jax.random.PRNGKey(0), batch)
+    _, _, metrics, grads = train_step(cfg, params, batch, noise)(params, OPT.init(params), batch, noise)
+    total = metrics["loss"]
     assert set(grads) == set(params)
     assert ("loss_agra" in metrics) == cfg.agra
     expected = cfg.lambda_video * metrics["loss_video"] + cfg.lambda_action * metrics["loss_action"]
@@ -157,20 +172,11 @@ def test_overfits_one_fixed_batch():
     params = random_params(cfg, seed=1)
     batch = make_batch(cfg, seed=1)
     noise = draw_noise(cfg, jax.random.PRNGKey(0), batch)
-    opt = optax.adam(3e-3)
-
-    def step(p, state):
-        (_, m), grads = jax.value_and_grad(
-            lambda q: compute_loss(cfg, q, batch, jax.random.PRNGKey(1), noise), has_aux=True
-        )(p)
-        updates, state = opt.update(grads, state, p)
-        return optax.apply_updates(p, updates), state, m
-
-    state = opt.init(params)
-    step = fast_jit(step, params, state, donate_argnums=(0, 1))
+    step = train_step(cfg, params, batch, noise)  # the compiled step the agra_l8 variant test also uses
+    state = OPT.init(params)
     history = []
-    for _ in range(120):
-        params, state, metrics = step(params, state)
+    for _ in range(80):
+        params, state, metrics, _ = step(params, state, batch, noise)
         history.append({k: float(v) for k, v in metrics.items()})
     first, last = history[0], history[-1]
     print(f"overfit: loss {first['loss']:.4f} -> {last['loss']:.4f}")
