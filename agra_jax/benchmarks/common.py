@@ -102,9 +102,11 @@ def load_config(spec: str, overrides: Sequence[str] = ()):
 def ensure_bench_data(config, workdir: str):
     """Make ``config`` buildable here: a config without datasets gets a small synthetic LeRobot dataset
     at its window and image size (identity normalisation); a ``text.kind=cache`` without a cache path
-    uses hashed embeddings of the same shape; the toy world writes only a few episodes. Step time does
+    uses hashed embeddings of the same shape; the toy world writes only a few episodes; the loader
+    runs in-process. Step time does
     not depend on these values. Returns the (modified) config."""
     with config.unlocked():
+        config.data.num_workers = 0  # the step benchmarks draw a single batch
         if "toyworld" in config and config.toyworld.enabled:
             config.toyworld.episodes = min(config.toyworld.episodes, 6)
         elif not config.data.sources:

@@ -173,11 +173,20 @@ def _torch_batch(batch: dict) -> dict:
     return out
 
 
-def compare_torch(config, *, batch_size: int | None = None, warmup: int = 2, iters: int = 10, seed: int = 0) -> dict:
+def compare_torch(
+    config,
+    *,
+    batch_size: int | None = None,
+    warmup: int = 2,
+    iters: int = 10,
+    seed: int = 0,
+    compile_options: dict | None = None,
+) -> dict:
     """Time one train step of agra_jax and of the PyTorch reference on ``config``'s model (fp32).
 
     Returns ``{"jax": timing, "torch": timing, "speedup_vs_torch", "loss_rel_err", "batch_size",
-    "grid", "text_len", "num_params", "torch_threads"}`` (timings as :func:`~agra_jax.benchmarks.common.summarize`).
+    "grid", "text_len", "num_params", "torch_threads", "compile_s"}`` (timings as
+    :func:`~agra_jax.benchmarks.common.summarize`). ``compile_options`` go to XLA (tests pass fast ones).
     """
     import torch
 
@@ -189,13 +198,17 @@ def compare_torch(config, *, batch_size: int | None = None, warmup: int = 2, ite
 
     model, torch_step = torch_trainer(cfg, params, config)
     noise = {k: np.array(v) for k, v in draw_noise(cfg, jax.random.PRNGKey(seed + 1), batch).items()}
-    ours = float(jax.jit(lambda p: compute_loss(cfg, p, batch, jax.random.PRNGKey(0), noise)[0])(params))
+    loss = jax.jit(lambda p: compute_loss(cfg, p, batch, jax.random.PRNGKey(0), noise)[0])
+    ours = float(loss.lower(params).compile(compile_options)(params))
     with torch.no_grad():
         ref = float(model.compute_loss(tb, {k: torch.from_numpy(v) for k, v in noise.items()})[0])
     num_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(params))
 
     state, jax_step = jax_trainer(cfg, params, config)
     device_batch = jax.device_put(batch)
+    t0 = time.perf_counter()
+    jax_step = jax_step.lower(state, {}, device_batch).compile(compile_options)
+    compile_s = time.perf_counter() - t0
     holder = {"state": state}
 
     def run_jax() -> None:
@@ -228,6 +241,7 @@ def compare_torch(config, *, batch_size: int | None = None, warmup: int = 2, ite
         "num_params": num_params,
         "torch_threads": torch.get_num_threads(),
         "backend": jax.default_backend(),
+        "compile_s": compile_s,
     }
 
 
@@ -238,8 +252,8 @@ def format_compare(r: dict) -> str:
         f"text {r['text_len']} tokens, fp32; jax backend {r['backend']}, torch threads {r['torch_threads']}",
         f"timed: one optimiser step on precomputed inputs (loss+backward+clip+AdamW), median of {len(j['times'])}",
         f"loss on a shared noise draw: rel err {r['loss_rel_err']:.2e}",
-        f"agra_jax step: {j['median_s'] * 1e3:.1f} ms (min {j['min_s'] * 1e3:.1f}, first incl. compile "
-        f"{j['first_s']:.1f} s)",
+        f"agra_jax step: {j['median_s'] * 1e3:.1f} ms (min {j['min_s'] * 1e3:.1f}, first "
+        f"{j['first_s']:.2f} s; compile {r['compile_s']:.1f} s)",
         f"pytorch  step: {t['median_s'] * 1e3:.1f} ms (min {t['min_s'] * 1e3:.1f})",
         f"speedup_vs_torch: {r['speedup_vs_torch']:.2f}",
     ]
