@@ -7,7 +7,8 @@ and AGRA projector below; ``compute_loss(batch, noise)`` and ``sample_actions(..
 
 from agra_jax.torch_ref.action_dit import ActionDiT
 from agra_jax.torch_ref.bridge import Bridge
+from agra_jax.torch_ref.policy import TorchPolicy, load_policy
 from agra_jax.torch_ref.projector import AGRAProjector
 from agra_jax.torch_ref.wam import WorldActionModel
 
-__all__ = ["AGRAProjector", "ActionDiT", "Bridge", "WorldActionModel"]
+__all__ = ["AGRAProjector", "ActionDiT", "Bridge", "TorchPolicy", "WorldActionModel", "load_policy"]
