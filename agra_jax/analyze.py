@@ -39,8 +39,9 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def analyze(args: argparse.Namespace, policy=None) -> dict:
-    """Run one command; ``policy`` (a loaded :class:`agra_jax.policy.Policy` of ``args.checkpoint``) may be reused."""
+def analyze(args: argparse.Namespace, passes=None) -> dict:
+    """Run one command; ``passes`` (a :class:`agra_jax.diagnostics.forward.Passes` over the policy of
+    ``args.checkpoint``) may be reused across commands, with its compiled functions."""
     from agra_jax.diagnostics import attention, future, intervene, pca
     from agra_jax.diagnostics.data import load_samples
     from agra_jax.diagnostics.forward import Passes
@@ -48,8 +49,8 @@ def analyze(args: argparse.Namespace, policy=None) -> dict:
     from agra_jax.policy import load_policy, resolve_checkpoint
 
     step_dir = resolve_checkpoint(args.checkpoint)
-    policy = load_policy(step_dir) if policy is None else policy
-    passes = Passes(policy)
+    passes = Passes(load_policy(step_dir)) if passes is None else passes
+    policy = passes.policy
     samples = load_samples(policy, step_dir, data=args.data, num=args.samples, seed=args.seed, masks=args.masks)
     if args.command == "attention":
         report = attention.run(passes, samples, args.out, seed=args.seed, mask_threshold=args.mask_threshold)

@@ -61,6 +61,7 @@ def offline_errors(policy, step_dir: str, data: str, *, episodes: int, window_st
     normalizer = _action_normalizer(policy, step_dir, source)
     k = policy.cfg.action.action_horizon
     size = tuple(policy.image_size)
+    resize_mode = policy.config.data.get("resize_mode", "stretch")
 
     windows = []
     n_eps = source.num_episodes if episodes <= 0 else min(episodes, source.num_episodes)
@@ -76,7 +77,7 @@ def offline_errors(policy, step_dir: str, data: str, *, episodes: int, window_st
         images, states, truth, valid, texts = [], [], [], [], []
         for pos, t in part:
             low, n = source.low_dim(pos), source.length(pos)
-            images.append(resize(source.frames(pos, np.asarray([t])), size, policy.config.data.resize_mode)[0])
+            images.append(resize(source.frames(pos, np.asarray([t])), size, resize_mode)[0])
             states.append(low.state[t])
             steps = t + np.arange(k)
             truth.append(low.action[np.minimum(steps, n - 1)])
