@@ -121,6 +121,8 @@ class PolicyServer(ThreadingHTTPServer):
         self.lock = threading.Lock()
         self.rng = np.random.default_rng(seed)
         self.requests = 0
+        self.max_requests: int | None = None
+        self.count_lock = threading.Lock()
 
     @property
     def port(self) -> int:
@@ -157,11 +159,15 @@ class PolicyServer(ThreadingHTTPServer):
 
     def serve(self, max_requests: int | None = None) -> None:
         """Serve forever, or until ``max_requests`` requests have been answered."""
-        if max_requests is None:
-            self.serve_forever()
-            return
-        while self.requests < max_requests:
-            self.handle_request()
+        self.max_requests = max_requests
+        self.serve_forever()
+
+    def count_request(self) -> None:
+        with self.count_lock:
+            self.requests += 1
+            done = self.max_requests is not None and self.requests == self.max_requests
+        if done:
+            threading.Thread(target=self.shutdown, daemon=True).start()
 
 
 class _Handler(BaseHTTPRequestHandler):
@@ -182,7 +188,7 @@ class _Handler(BaseHTTPRequestHandler):
         self.send_header("Content-Length", str(len(body)))
         self.end_headers()
         self.wfile.write(body)
-        self.server.requests += 1
+        self.server.count_request()
         log.info("%s %s -> %d in %.1f ms%s", self.command, self.path, status, latency,
                  f" ({payload['error']})" if "error" in payload else "")  # fmt: skip
 
