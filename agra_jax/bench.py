@@ -35,6 +35,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="also write the raw result here")
     p.add_argument("--compare-torch", action="store_true", help="train: also time the PyTorch reference")
     p.add_argument("--batch-size", type=int, default=None, help="train --compare-torch: batch (default: config's)")
+    p.add_argument("--torch-threads", type=int, default=None, help="train --compare-torch: torch.set_num_threads")
     p.add_argument("--devices", default="8,32", help="memory: device counts to mock, comma-separated")
     p.add_argument("--remat", default="none,save_attn,dots_no_batch,full", help="memory: video remat policies")
     p.add_argument("--per-device-batch", type=int, default=8, help="memory: batch per device")
@@ -84,7 +85,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.what == "train" and args.compare_torch:
         from agra_jax.benchmarks.compare_torch import compare_torch, format_compare
 
-        result = compare_torch(config, batch_size=args.batch_size, warmup=args.warmup, iters=args.iters)
+        result = compare_torch(
+            config,
+            batch_size=args.batch_size,
+            warmup=args.warmup,
+            iters=args.iters,
+            torch_threads=args.torch_threads,
+        )
         text = format_compare(result)
     elif args.what == "train":
         from agra_jax.benchmarks.train import bench_train, format_train

@@ -16,7 +16,8 @@ timed, per side, is one full optimiser step:
 
 Both run in fp32. The steps are interleaved (one JAX step, one torch step, ...) after warm-up so
 that load from other processes hits both alike; the median of each is reported. Before timing, the
-two losses on one shared noise draw are compared (``loss_rel_err``) to show they compute the same thing.
+torch loss on the noise of the first JAX step is compared with that step's loss (``loss_rel_err``):
+the two sides compute the same thing.
 """
 
 from __future__ import annotations
@@ -181,12 +182,16 @@ def compare_torch(
     iters: int = 10,
     seed: int = 0,
     compile_options: dict | None = None,
+    torch_threads: int | None = None,
 ) -> dict:
     """Time one train step of agra_jax and of the PyTorch reference on ``config``'s model (fp32).
 
     Returns ``{"jax": timing, "torch": timing, "speedup_vs_torch", "loss_rel_err", "batch_size",
     "grid", "text_len", "num_params", "torch_threads", "compile_s"}`` (timings as
-    :func:`~agra_jax.benchmarks.common.summarize`). ``compile_options`` go to XLA (tests pass fast ones).
+    :func:`~agra_jax.benchmarks.common.summarize`). ``compile_options`` go to XLA (tests pass fast ones);
+    ``torch_threads``: ``torch.set_num_threads``
+    (default: torch's own choice). The first step of each side is untimed (``first_s``), then
+    ``warmup - 1`` more.
     """
     import torch
 
@@ -196,24 +201,28 @@ def compare_torch(
     batch = model_batch(cfg, b, grid, text_len, seed)
     tb = _torch_batch(batch)
 
+    if torch_threads:
+        torch.set_num_threads(torch_threads)
     model, torch_step = torch_trainer(cfg, params, config)
-    noise = {k: np.array(v) for k, v in draw_noise(cfg, jax.random.PRNGKey(seed + 1), batch).items()}
-    loss = jax.jit(lambda p: compute_loss(cfg, p, batch, jax.random.PRNGKey(0), noise)[0])
-    ours = float(loss.lower(params).compile(compile_options)(params))
-    with torch.no_grad():
-        ref = float(model.compute_loss(tb, {k: torch.from_numpy(v) for k, v in noise.items()})[0])
     num_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(params))
-
     state, jax_step = jax_trainer(cfg, params, config)
+    # The first JAX step draws its noise from fold_in(rng, 0): the torch loss on the same draw and the
+    # same (initial) weights must match the loss that step reports.
+    noise = draw_noise(cfg, jax.random.fold_in(state.rng, 0), batch)
+    noise = {k: torch.from_numpy(np.array(v)) for k, v in noise.items()}
+    with torch.no_grad():
+        ref = float(model.compute_loss(tb, noise)[0])
     device_batch = jax.device_put(batch)
     t0 = time.perf_counter()
     jax_step = jax_step.lower(state, {}, device_batch).compile(compile_options)
     compile_s = time.perf_counter() - t0
-    holder = {"state": state}
+    holder = {"state": state, "loss": None}
 
     def run_jax() -> None:
         holder["state"], metrics = jax_step(holder["state"], {}, device_batch)
         jax.block_until_ready((holder["state"], metrics))
+        if holder["loss"] is None:
+            holder["loss"] = float(metrics["loss"])
 
     def timed(fn) -> float:
         t0 = time.perf_counter()
@@ -222,6 +231,7 @@ def compare_torch(
 
     first_jax = timed(run_jax)
     first_torch = timed(lambda: torch_step(tb))
+    ours = holder["loss"]
     for _ in range(max(warmup - 1, 0)):
         run_jax()
         torch_step(tb)

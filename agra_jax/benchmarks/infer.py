@@ -2,7 +2,7 @@
 the observation, the bridge and cross-attention K/V once, then ``num_inference_steps`` (4) Euler
 steps of the action DiT.
 
-Two figures per batch size, both jitted, warm-up (compile) excluded, median of ``iters``:
+Two figures per batch size, both AOT-compiled first, warm-up excluded, median of ``iters``:
 ``model``: from precomputed observation latents and text rows (what ``sample_actions`` takes);
 ``with_vae``: plus the frozen VAE encoding of the one observation frame, as
 ``agra_jax.policy.Policy`` runs it (image uint8 -> actions). Random weights (latency does not
@@ -21,8 +21,19 @@ import numpy as np
 from agra_jax.benchmarks.common import time_calls
 
 
-def bench_infer(config, *, batch_sizes=(1, 8), warmup: int = 1, iters: int = 10, seed: int = 0) -> list[dict[str, Any]]:
-    """``[{"batch_size", "model": timing, "with_vae": timing, "chunks_per_s"}]`` (timings in seconds)."""
+def bench_infer(
+    config,
+    *,
+    batch_sizes=(1, 8),
+    warmup: int = 1,
+    iters: int = 10,
+    seed: int = 0,
+    compile_options: dict | None = None,
+) -> list[dict[str, Any]]:
+    """``[{"batch_size", "model": timing, "with_vae": timing, "chunks_per_s"}]`` (timings in seconds).
+
+    ``compile_options`` go to XLA (tests pass fast ones).
+    """
     from agra_jax.models import vae as vae_lib
     from agra_jax.models.wam import init_wam, sample_actions
     from agra_jax.training.task import wam_config_from
@@ -58,8 +69,12 @@ def bench_infer(config, *, batch_sizes=(1, 8), warmup: int = 1, iters: int = 10,
         video_noise = jnp.asarray(g.standard_normal((b, t - n_cond, lh, lw, v.latent_channels)), jnp.float32)
         image = jnp.asarray(g.integers(0, 256, (b, h, w, 3), dtype=np.uint8))
         inputs = (obs, text, state, emb, action_noise, video_noise)
-        model = time_calls(_runner(model_jit, params, *inputs), warmup=warmup, iters=iters)
-        full = time_calls(_runner(policy_jit, params, vae_params, image, *inputs[1:]), warmup=warmup, iters=iters)
+        model_args = (params, *inputs)
+        full_args = (params, vae_params, image, *inputs[1:])
+        model_fn_c = model_jit.lower(*model_args).compile(compile_options)
+        full_fn_c = policy_jit.lower(*full_args).compile(compile_options)
+        model = time_calls(_runner(model_fn_c, *model_args), warmup=warmup, iters=iters)
+        full = time_calls(_runner(full_fn_c, *full_args), warmup=warmup, iters=iters)
         rows.append({"batch_size": b, "model": model, "with_vae": full, "chunks_per_s": b / full["median_s"]})
     return rows
 
