@@ -24,6 +24,7 @@ import jax
 import ml_collections
 import numpy as np
 
+from agra_jax.convert import cosmos
 from agra_jax.convert.export import DTYPES, _cast, check_params, export_vae, export_video_dit, save_safetensors
 from agra_jax.convert.policy_keymap import params_to_torch
 
@@ -78,13 +79,26 @@ def load_checkpoint(checkpoint: str) -> dict[str, Any]:
     }
 
 
+def _check_options(dtype: str, video_format: str) -> None:
+    if dtype not in DTYPES:
+        raise ValueError(f"--dtype={dtype!r}: use one of {DTYPES}")
+    if video_format not in cosmos.FORMATS:
+        raise ValueError(f"--video-format={video_format!r}: use one of {cosmos.FORMATS}")
+
+
 def export_policy(
     checkpoint: str, out_dir: str, *, dtype: str = "float32", video_format: str = "diffusers"
 ) -> dict[str, str]:
-    """Write ``out_dir/{video_dit,vae,policy}`` (see the module docstring); returns the three directories."""
-    if dtype not in DTYPES:
-        raise ValueError(f"--dtype={dtype!r}: use one of {DTYPES}")
-    ck = load_checkpoint(checkpoint)
+    """Write ``out_dir/{video_dit,vae,policy}`` for a checkpoint (see the module docstring)."""
+    _check_options(dtype, video_format)  # before the (slow) restore
+    return write_policy(load_checkpoint(checkpoint), out_dir, dtype=dtype, video_format=video_format)
+
+
+def write_policy(
+    ck: dict[str, Any], out_dir: str, *, dtype: str = "float32", video_format: str = "diffusers"
+) -> dict[str, str]:
+    """Write a :func:`load_checkpoint` result; returns the three directories."""
+    _check_options(dtype, video_format)
     cfg, params = ck["cfg"], ck["params"]
     dirs = {name: os.path.join(os.path.abspath(out_dir), name) for name in ("video_dit", "vae", "policy")}
     export_video_dit(params["video_dit"], cfg.video, dirs["video_dit"], video_format=video_format, dtype=dtype)

@@ -191,7 +191,9 @@ def load_policy(path: str, *, device: str = "cpu") -> TorchPolicy:
         raise ValueError(f"{path}: weights do not match policy/config.json's model: {err}") from err
     model = model.float().to(device)
 
-    vae = AutoencoderKLWan.from_pretrained(_require(os.path.join(path, "vae"), "VAE"), torch_dtype=torch.float32)
+    vae_dir = _require(os.path.join(path, "vae"), "VAE")
+    _require(os.path.join(vae_dir, "diffusion_pytorch_model.safetensors"), "VAE weights")
+    vae = AutoencoderKLWan.from_pretrained(vae_dir, torch_dtype=torch.float32, use_safetensors=True)
     table_path = _require(os.path.join(policy_dir, "text_table.safetensors"), "instruction table")
     table = read_state_dict(table_path)["text_table"]
     n = len(meta["assets"]["instructions"])
