@@ -121,7 +121,7 @@ def offline_errors(policy, step_dir: str, data: str, *, episodes: int, window_st
 
 
 def evaluate(args: argparse.Namespace, policy=None) -> dict:
-    from agra_jax.diagnostics.data import checkpoint_workdir, is_toyworld
+    from agra_jax.diagnostics.data import checkpoint_workdir
     from agra_jax.policy import load_policy, resolve_checkpoint
 
     step_dir = resolve_checkpoint(args.checkpoint)
@@ -148,7 +148,7 @@ def evaluate(args: argparse.Namespace, policy=None) -> dict:
     report["offline"]["seconds"] = time.time() - t0
     off = report["offline"]["normalized"]
     print(f"offline: normalised MSE {off['mse']:.4f} (per step {np.round(off['mse_per_step'], 4).tolist()})")
-    if toy and args.closed_loop_episodes > 0 and is_toyworld(data):
+    if toy and args.closed_loop_episodes > 0:
         from agra_jax.toyworld.demo import evaluate as closed_loop
 
         splits = args.splits.split(",") if args.splits else list(policy.config.toyworld.eval_splits)

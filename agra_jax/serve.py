@@ -103,10 +103,10 @@ def parse_request(policy, payload) -> tuple[dict, bool, int | None, object]:
     else:
         raise RequestError("missing 'instruction' (or 'instruction_id')")
     seed = payload.get("seed")
-    if seed is not None:
-        seed = int(seed.item() if isinstance(seed, np.generic) else seed) if not isinstance(seed, bool) else None
-        if seed is None or seed < 0:
-            raise RequestError("'seed' must be a non-negative integer")
+    if isinstance(seed, np.generic):
+        seed = seed.item()
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
+        raise RequestError(f"'seed' must be a non-negative integer, got {seed!r}")
     return obs, batched, seed, emb
 
 
