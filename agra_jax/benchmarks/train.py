@@ -108,7 +108,7 @@ def format_train(r: dict) -> str:
         f"step time: {s['median_s'] * 1e3:.1f} ms median of {len(s['times'])} (min {s['min_s'] * 1e3:.1f} ms), "
         f"loss {r['loss']:.4f}",
         f"samples/s: {r['samples_per_s']:.2f}",
-        f"TFLOP/step (analytic): {r['tflop_per_step']:.4f}; TFLOP/s/device: {r['tflops_per_device']:.4f}; MFU: {mfu}",
+        f"TFLOP/step (analytic): {r['tflop_per_step']:.4g}; TFLOP/s/device: {r['tflops_per_device']:.4g}; MFU: {mfu}",
     ]
     if r["temp_gb"] is not None:
         lines.append(f"compiled temp memory per device: {r['temp_gb']:.3f} GB; peak in use: {r['peak_memory_gb']}")
