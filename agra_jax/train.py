@@ -40,6 +40,9 @@ def main(argv: list[str]) -> None:
     from agra_jax.training.task import build_task
 
     config = _CONFIG.value
+    if config.train.compilation_cache:
+        jax.config.update("jax_compilation_cache_dir", os.path.expanduser(config.train.compilation_cache))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     workdir = os.path.abspath(_WORKDIR.value)
     os.makedirs(workdir, exist_ok=True)
     task = build_task(config, workdir)  # validates every field before anything compiles

@@ -7,7 +7,7 @@ evaluates closed loop per split and writes rollout PNGs.
 Args after ``:``: ``variant`` (paper variant), ``target`` (segmentation | dinov2: random-init tiny DINOv2).
 """
 
-from configs.common import base_config, parse_arg
+from agra_jax.config_defaults import base_config, parse_arg
 
 
 def get_config(arg: str | None = None):
@@ -25,7 +25,7 @@ def get_config(arg: str | None = None):
     c.model.max_action_dim = 3
     c.model.num_embodiments = 2
     c.model.lambda_agra = 0.1
-    c.vae.preset = "tiny"
+    c.vae.preset = "micro"
     c.vae.dtype = "float32"
     c.target.kind = args.get("target", "segmentation")
     c.target.size = "tiny"

@@ -7,7 +7,7 @@ with video frames every 3rd step, batch 256, Cosmos lr 1e-5, head lr 1e-4, cosin
 Stages: ``stage=video_only`` (pure video adaptation, ~5k steps), ``stage=joint`` (60k), ``stage=head_finetune`` (2k).
 """
 
-from configs.common import base_config, parse_arg
+from agra_jax.config_defaults import base_config, parse_arg
 
 STAGE_STEPS = {"video_only": 5_000, "joint": 60_000, "head_finetune": 2_000}
 
@@ -18,6 +18,8 @@ def get_config(arg: str | None = None):
     c.name = "real"
     c.model.variant = args.get("variant", "agra_l8")
     c.train.stage = args.get("stage", "joint")
+    if c.train.stage not in STAGE_STEPS:
+        raise ValueError(f"configs/real.py stage={c.train.stage!r}: use one of {sorted(STAGE_STEPS)}")
     c.train.num_steps = STAGE_STEPS[c.train.stage]
     c.mesh.fsdp = 8
     c.lock()

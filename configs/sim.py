@@ -4,7 +4,7 @@ stride-1 video frames, Cosmos and head lr both 1e-4, 80k steps (full data) or 40
     python -m agra_jax.train --config=configs/sim.py:regime=few_shot --workdir=DIR --config.data.sources=...
 """
 
-from configs.common import base_config, parse_arg
+from agra_jax.config_defaults import base_config, parse_arg
 
 
 def get_config(arg: str | None = None):

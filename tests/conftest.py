@@ -11,6 +11,13 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_default_matmul_precision", "highest")
+# One persistent XLA cache for the whole test session (and its subprocesses): identical programs
+# (the same tiny training step in several tests) compile once.
+_CACHE = os.environ.setdefault(
+    "AGRA_TEST_XLA_CACHE", os.path.join(os.path.dirname(__file__), "..", ".pytest_cache", "xla")
+)
+jax.config.update("jax_compilation_cache_dir", os.path.abspath(_CACHE))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 def rel_err(ours, ref) -> float:
@@ -24,3 +31,41 @@ def rel_err(ours, ref) -> float:
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+def demo_config(**train):
+    """The CPU demo config shrunk for tests (few episodes and steps)."""
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "configs" / "demo.py"
+    spec = importlib.util.spec_from_file_location("demo_config", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    cfg = module.get_config("")
+    cfg.toyworld.episodes = 6
+    cfg.toyworld.eval_episodes = 1
+    cfg.train.num_steps = 4
+    cfg.train.batch_size = 8  # divisible by the 8 fake devices
+    cfg.train.log_every = 2
+    cfg.train.checkpoint_every = 4
+    cfg.train.async_checkpoint = False
+    cfg.train.tensorboard = False
+    cfg.train.fast_compile = True
+    cfg.train.compilation_cache = ""  # the test session configures its own cache
+    cfg.vae.preset = "micro"
+    for key, value in train.items():
+        setattr(cfg.train, key, value)
+    return cfg
+
+
+@pytest.fixture(scope="session")
+def demo_checkpoint(tmp_path_factory):
+    """A workdir with a tiny trained toy-world checkpoint (shared by export/diagnostics/serve tests)."""
+    from agra_jax.training.loop import train
+    from agra_jax.training.task import build_task
+
+    workdir = str(tmp_path_factory.mktemp("demo_run"))
+    cfg = demo_config()
+    train(cfg, workdir, build_task(cfg, workdir))
+    return workdir

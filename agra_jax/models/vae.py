@@ -190,6 +190,8 @@ PRESETS: dict[str, VAEConfig] = {
     "wan2.1": VAEConfig(),
     # Same block structure (4 stages, 2 res blocks, temporal x4, spatial x8) at 1/6 of the width.
     "tiny": VAEConfig(base_dim=16),
+    # The CPU demo's random frozen tokenizer: same blocks at 1/24 of the width (XLA CPU convs are slow).
+    "micro": VAEConfig(base_dim=4),
 }
 
 

@@ -29,6 +29,50 @@ F32 = jnp.float32
 Dtype = Any
 
 
+class Conv3d(nn.Module):
+    """3-D convolution computed as a sum over the ``k_t`` temporal taps of 2-D convolutions.
+
+    Same parameters as ``nn.Conv`` (``kernel [kT, kH, kW, I, O]``, ``bias [O]``) and the same result
+    up to float summation order; XLA's CPU backend runs 2-D convolutions several times faster than
+    3-D ones (measured 4x on the tiny VAE's shapes), and on accelerators the split costs nothing.
+    ``padding``: ``((t0, t1), (h0, h1), (w0, w1))`` zeros, applied before the (strided) convolution.
+    """
+
+    features: int
+    kernel_size: tuple[int, int, int]
+    strides: tuple[int, int, int] = (1, 1, 1)
+    padding: tuple[tuple[int, int], ...] = ((0, 0), (0, 0), (0, 0))
+    dtype: Dtype = F32
+    param_dtype: Dtype = F32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kt, kh, kw = self.kernel_size
+        st, sh, sw = self.strides
+        kernel = self.param(
+            "kernel", nn.initializers.lecun_normal(), (kt, kh, kw, x.shape[-1], self.features), self.param_dtype
+        )
+        bias = self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype)
+        x = x.astype(self.dtype)
+        (t0, t1), hw_pad = self.padding[0], tuple(self.padding[1:])
+        x = jnp.pad(x, ((0, 0), (t0, t1), (0, 0), (0, 0), (0, 0)))
+        b, t, h, w, c = x.shape
+        t_out = (t - kt) // st + 1
+        out = None
+        for k in range(kt):
+            frames = jax.lax.slice_in_dim(x, k, k + st * (t_out - 1) + 1, stride=st, axis=1)
+            y = jax.lax.conv_general_dilated(
+                frames.reshape(b * t_out, h, w, c),
+                kernel[k].astype(self.dtype),
+                (sh, sw),
+                hw_pad,
+                dimension_numbers=("NHWC", "HWIO", "NHWC"),
+            )
+            out = y if out is None else out + y
+        out = out + bias.astype(self.dtype)
+        return out.reshape(b, t_out, *out.shape[1:])
+
+
 def causal_conv3d(
     features: int,
     kernel: tuple[int, int, int],
@@ -38,14 +82,14 @@ def causal_conv3d(
     stride: tuple[int, int, int] = (1, 1, 1),
     causal: bool = True,
     name: str | None = None,
-) -> nn.Conv:
+) -> Conv3d:
     """``WanCausalConv3d``: zero-pad ``k_t - 1`` frames in front (none after) and ``k // 2`` on H and W.
 
     ``causal=False`` is the unpadded conv of ``downsample3d``'s ``time_conv``.
     """
     kt, kh, kw = kernel
-    padding = ((kt - 1, 0), (kh // 2, kh // 2), (kw // 2, kw // 2)) if causal else "VALID"
-    return nn.Conv(features, kernel, strides=stride, padding=padding, dtype=dtype, param_dtype=param_dtype, name=name)
+    padding = ((kt - 1, 0), (kh // 2, kh // 2), (kw // 2, kw // 2)) if causal else ((0, 0), (0, 0), (0, 0))
+    return Conv3d(features, kernel, stride, padding, dtype=dtype, param_dtype=param_dtype, name=name)
 
 
 class ChannelRMSNorm(nn.Module):

@@ -32,6 +32,15 @@ class NonFiniteAbort(RuntimeError):
     """Too many consecutive non-finite steps."""
 
 
+# Cheaper XLA compilation (LLVM optimisation off) for tests and CPU smoke runs: compiles several times
+# faster, runs slower. ``train.fast_compile`` turns it on.
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def compiler_options(config) -> dict | None:
+    return FAST_COMPILE if config.train.fast_compile else None
+
+
 def _rules(config) -> tuple:
     return tuple((name, tuple(axes) if isinstance(axes, list | tuple) else axes) for name, axes in config.mesh.rules)
 
@@ -54,7 +63,11 @@ def build_state_fns(task, config, mesh):
     abstract_state = jax.tree_util.tree_map(
         lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), mesh_lib.unbox(abstract_boxed), state_shardings
     )
-    init = jax.jit(lambda key: mesh_lib.unbox(boxed_state(key)), out_shardings=state_shardings)
+    init = jax.jit(
+        lambda key: mesh_lib.unbox(boxed_state(key)),
+        out_shardings=state_shardings,
+        compiler_options=compiler_options(config),
+    )
     return abstract_state, state_shardings, labels, tx, schedules, init
 
 
@@ -112,6 +125,7 @@ def train(config, workdir: str, task) -> dict[str, Any]:
             in_shardings=(state_shardings, frozen_sh, batch_sharding),
             out_shardings=(state_shardings, None),
             donate_argnums=(0,),
+            compiler_options=compiler_options(config),
         )
         flops = task.flops_per_step(config.train.batch_size)
         peak = peak_tflops_per_device(config.train.peak_tflops)
@@ -153,7 +167,7 @@ def train(config, workdir: str, task) -> dict[str, Any]:
                             f"{int(state.nonfinite_streak)} consecutive non-finite steps at step {step} "
                             f"(train.max_nonfinite={config.train.max_nonfinite})"
                         )
-                stop = preempt.is_set()
+                stop = preempt.is_set() or step == config.train.stop_after
                 if step % config.train.checkpoint_every == 0 or step == config.train.num_steps or stop:
                     checkpointer.save(
                         step,
@@ -165,7 +179,7 @@ def train(config, workdir: str, task) -> dict[str, Any]:
                         force=True,
                     )
                 if stop:
-                    log.warning("%s received: checkpointed step %d, exiting", preempt.signal_name, step)
+                    log.warning("%s: checkpointed step %d, exiting", preempt.signal_name or "train.stop_after", step)
                     break
         finally:
             checkpointer.close()

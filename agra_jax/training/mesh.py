@@ -57,7 +57,11 @@ def mesh_shape(sizes: Sequence[int], n_devices: int) -> tuple[int, ...]:
 
 
 def make_mesh(sizes: Sequence[int] = (-1, 1, 1, 1), devices: Sequence[jax.Device] | None = None) -> Mesh:
+    """A mesh over ``devices`` (default: all). With no ``-1`` and fewer devices named than exist, the first
+    ``prod(sizes)`` devices are used (e.g. an unsharded single-device run on a multi-device host)."""
     devices = list(jax.devices() if devices is None else devices)
+    if -1 not in sizes and int(np.prod(sizes)) < len(devices) and jax.process_count() == 1:
+        devices = devices[: int(np.prod(sizes))]
     shape = mesh_shape(sizes, len(devices))
     return jax.make_mesh(shape, MESH_AXES, axis_types=(AxisType.Auto,) * len(MESH_AXES), devices=devices)
 

@@ -1,4 +1,4 @@
-"""Shared pieces of the training configs (ml_collections).
+"""Defaults shared by the training configs in ``configs/`` (ml_collections).
 
 A config file defines ``get_config(arg: str)``; ``arg`` is what follows ``:`` on the command line,
 a comma-separated list of ``key=value`` (``variant=agra_l15,stage=head_finetune``). Every field is
@@ -95,6 +95,9 @@ def base_config() -> ml_collections.ConfigDict:
     c.train.max_nonfinite = 10
     c.train.peak_tflops = 0.0  # 0: from the device kind
     c.train.tensorboard = True
+    c.train.fast_compile = False  # XLA optimisation off: faster compiles, slower steps (tests, CPU smoke runs)
+    c.train.stop_after = 0  # >0: checkpoint and exit at this step (a time-sliced job); rerun to continue
+    c.train.compilation_cache = "~/.cache/agra_jax/xla"  # persistent XLA cache ("" disables)
     c.train.profile_start = -1
     c.train.profile_steps = 5
 

@@ -1,0 +1,138 @@
+"""End-to-end training on the toy world: logs, checkpoints, exact resume (in-process and after
+SIGTERM / kill -9 of the CLI), sharded == unsharded, and a 2-process run == a 1-process run."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from conftest import demo_config
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _losses(workdir):
+    with open(os.path.join(workdir, "metrics.jsonl")) as fh:
+        return {r["step"]: r["loss"] for r in map(json.loads, fh)}
+
+
+def _train(workdir, **train):
+    from agra_jax.training.loop import train as run
+    from agra_jax.training.task import build_task
+
+    cfg = demo_config(**train)
+    return run(cfg, workdir, build_task(cfg, workdir))
+
+
+def test_demo_checkpoint_has_everything(demo_checkpoint):
+    ckpt = os.path.join(demo_checkpoint, "checkpoints", "4")
+    for item in ("state", "params", "config", "stats", "data"):
+        assert os.path.isdir(os.path.join(ckpt, item)), item
+    records = [json.loads(line) for line in open(os.path.join(demo_checkpoint, "metrics.jsonl"))]
+    assert [r["step"] for r in records] == [2, 4]
+    for key in ("loss", "loss_video", "loss_action", "loss_agra", "lr", "step_time_s", "tflops_per_device"):
+        assert key in records[0], key
+    assert all(np.isfinite(r["loss"]) for r in records)
+
+
+def test_stop_and_resume_equals_uninterrupted(tmp_path, demo_checkpoint):
+    a = str(tmp_path / "a")
+    assert _train(a, stop_after=2)["final_step"] == 2
+    assert _train(a)["final_step"] == 4
+    assert _losses(a) == _losses(demo_checkpoint)  # bit for bit, data iterator included
+
+
+def test_sharded_equals_unsharded(tmp_path, demo_checkpoint):
+    from agra_jax.training.loop import train
+    from agra_jax.training.task import build_task
+
+    cfg = demo_config()
+    cfg.mesh.data, cfg.mesh.fsdp = 1, 1  # one device
+    work = str(tmp_path / "single")
+    train(cfg, work, build_task(cfg, work))
+    single, sharded = _losses(work), _losses(demo_checkpoint)  # the fixture runs data 8 on 8 devices
+    assert single.keys() == sharded.keys()
+    np.testing.assert_allclose(list(single.values()), list(sharded.values()), rtol=2e-5)
+
+
+def _cli(workdir, *extra, nproc=None):
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=8")
+    args = [
+        "--config=configs/demo.py",
+        f"--workdir={workdir}",
+        "--config.toyworld.episodes=6",
+        "--config.toyworld.eval_episodes=1",
+        "--config.train.batch_size=8",
+        "--config.train.log_every=1",
+        "--config.train.checkpoint_every=2",
+        "--config.train.tensorboard=False",
+        "--config.vae.preset=micro",
+        "--config.train.fast_compile=True",
+        f"--config.train.compilation_cache={os.path.abspath(os.environ['AGRA_TEST_XLA_CACHE'])}",
+        *extra,
+    ]
+    if nproc:
+        env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+        cmd = ["bash", "launch/local.sh", str(nproc), "4", *args]
+    else:
+        cmd = [sys.executable, "-m", "agra_jax.train", *args]
+    return subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _wait_for(path, proc, timeout=600):
+    t0 = time.time()
+    while not os.path.exists(path):
+        if proc.poll() is not None:
+            raise AssertionError(f"training exited early:\n{proc.stdout.read()[-3000:]}")
+        if time.time() - t0 > timeout:
+            proc.kill()
+            raise AssertionError(f"timed out waiting for {path}")
+        time.sleep(0.2)
+
+
+@pytest.mark.slow
+def test_sigterm_and_kill9_resume_bit_exact(tmp_path):
+    steps = "--config.train.num_steps=12"
+    work, ref = str(tmp_path / "run"), str(tmp_path / "ref")
+    proc = _cli(ref, steps)
+    assert proc.wait(timeout=900) == 0, proc.stdout.read()[-3000:]
+    # SIGTERM after the first checkpoint: the process checkpoints where it is and exits cleanly
+    proc = _cli(work, steps)
+    _wait_for(os.path.join(work, "checkpoints", "2", "params"), proc)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=300) == 0
+    steps_after_term = sorted(int(s) for s in os.listdir(os.path.join(work, "checkpoints")) if s.isdigit())
+    assert steps_after_term[-1] >= 2 and steps_after_term[-1] < 12
+    # kill -9 mid-run: restart resumes from the latest complete checkpoint
+    proc = _cli(work, steps)
+    target = steps_after_term[-1] + 2 - steps_after_term[-1] % 2
+    _wait_for(os.path.join(work, "checkpoints", str(target), "params"), proc)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    proc = _cli(work, steps)
+    assert proc.wait(timeout=900) == 0, proc.stdout.read()[-3000:]
+    assert _losses(work) == _losses(ref)
+
+
+@pytest.mark.slow
+def test_two_processes_equal_one_process(tmp_path):
+    from agra_jax.training.checkpoints import restore_params
+
+    one, two = str(tmp_path / "one"), str(tmp_path / "two")
+    steps = ("--config.train.num_steps=4", "--config.mesh.fsdp=4")
+    proc = _cli(one, *steps)
+    assert proc.wait(timeout=900) == 0, proc.stdout.read()[-3000:]
+    proc = _cli(two, *steps, nproc=2)
+    out = proc.communicate(timeout=900)[0]
+    assert proc.returncode == 0, out[-3000:]
+    a, b = _losses(one), _losses(two)
+    assert a.keys() == b.keys()
+    np.testing.assert_allclose(list(a.values()), list(b.values()), rtol=2e-5)
+    params, _, _ = restore_params(os.path.join(two, "checkpoints", "4"))  # in this one process
+    assert "video_dit" in params
