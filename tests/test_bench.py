@@ -1,6 +1,6 @@
 """Benchmark harness at tiny sizes: timing/override helpers, the agra_jax-vs-PyTorch step comparison
-(same weights, same inputs: equal losses), the train-step bench (FLOPs / MFU bookkeeping), the AOT
-memory bench on the 8 fake devices (full remat needs less temporary memory than none), inference
+(same weights, same inputs: equal losses), the train-step bench (FLOPs / MFU bookkeeping) and the AOT
+memory bench of the same step on the 8 fake devices (full remat needs less temporary memory), inference
 latency rows and the loader-vs-consumption ratio. The benchmark runs themselves are not tests."""
 
 from __future__ import annotations
@@ -54,11 +54,13 @@ def test_compare_torch_same_loss_and_speedup_line():
     assert re.fullmatch(r"speedup_vs_torch: \d+\.\d\d", format_compare(r).splitlines()[-1])
 
 
-def test_bench_train_flops_and_mfu(tmp_path):
+def test_bench_train_flops_mfu_and_memory(tmp_path):
+    from agra_jax.benchmarks.memory import bench_memory, format_memory
     from agra_jax.benchmarks.train import bench_train, format_train
     from agra_jax.training.task import build_task
 
     cfg = _tiny_demo(peak_tflops=0.5)
+    assert cfg.model.video_remat == "none"
     r = bench_train(cfg, workdir=str(tmp_path), warmup=1, iters=2, compile_options=FAST)
     print(f"\n{format_train(r)}")
     flops = build_task(cfg, str(tmp_path)).flops_per_step(8)
@@ -69,18 +71,12 @@ def test_bench_train_flops_and_mfu(tmp_path):
     assert r["mfu"] == pytest.approx(r["tflops_per_device"] / 0.5)
     assert r["loss"] == r["loss"] and r["compile_s"] > 0  # finite loss, compile timed
 
-
-def test_memory_remat_reduces_temp(tmp_path):
-    from agra_jax.benchmarks.memory import bench_memory, format_memory
-
-    rows = bench_memory(
-        _tiny_demo(), remat=("none", "full"), per_device_batch=2, workdir=str(tmp_path), compile_options=FAST
-    )
-    print(f"\n{format_memory(rows)}")
-    none, full = rows
-    assert none["n_devices"] == 8 and none["batch_size"] == 16
-    assert full["temp_gb"] < none["temp_gb"], (full["temp_gb"], none["temp_gb"])
-    assert none["peak_gb"] > none["state_gb"] > 0 and none["fits_80gb"]
+    # The same step (batch 8 on the 8 fake devices), abstract inputs, full remat: less temporary memory.
+    (row,) = bench_memory(cfg, remat=("full",), per_device_batch=1, workdir=str(tmp_path), compile_options=FAST)
+    print(format_memory([row]))
+    assert row["n_devices"] == 8 and row["batch_size"] == 8
+    assert 0 < row["temp_gb"] < r["temp_gb"], (row["temp_gb"], r["temp_gb"])
+    assert row["peak_gb"] > row["state_gb"] > 0 and row["fits_80gb"]
 
 
 def test_infer_rows():
