@@ -140,4 +140,5 @@ def test_future_command(passes, demo_checkpoint, tmp_path):
     assert frames[0].shape == (2 * h, 4 * w, 3)
     mse = rep["latent_mse"]
     assert all(np.isfinite(v) for v in mse.values())
-    assert set(rep["pixel_psnr_future"]) == {"ground truth", "vae recon", "one step", "2 steps"}
+    assert set(rep["pixel_psnr_future"]) == {"vae recon", "one step", "2 steps"}
+    assert rep["rows"] == ["ground truth", "vae recon", "one step", "2 steps"]

@@ -88,7 +88,9 @@ def run(
             "noise": float(jnp.mean((jnp.asarray(noise) - truth[:, fut]) ** 2)),
         },
         "pixel_psnr_future": {
-            name: psnr(v[:, first_future_px:frames], clip[:, first_future_px:frames]) for name, v in videos.items()
+            name: psnr(v[:, first_future_px:frames], clip[:, first_future_px:frames])
+            for name, v in videos.items()
+            if name != "ground truth"
         },
         "rows": list(videos),
         "png": str(png),
