@@ -261,7 +261,7 @@ def format_compare(r: dict) -> str:
         f"model: {r['num_params'] / 1e6:.3f} M params, batch {r['batch_size']}, latent grid {r['grid']}, "
         f"text {r['text_len']} tokens, fp32; jax backend {r['backend']}, torch threads {r['torch_threads']}",
         f"timed: one optimiser step on precomputed inputs (loss+backward+clip+AdamW), median of {len(j['times'])}",
-        f"loss on a shared noise draw: rel err {r['loss_rel_err']:.2e}",
+        f"loss of the first step vs torch on the same noise: rel err {r['loss_rel_err']:.2e}",
         f"agra_jax step: {j['median_s'] * 1e3:.1f} ms (min {j['min_s'] * 1e3:.1f}, first "
         f"{j['first_s']:.2f} s; compile {r['compile_s']:.1f} s)",
         f"pytorch  step: {t['median_s'] * 1e3:.1f} ms (min {t['min_s'] * 1e3:.1f})",
