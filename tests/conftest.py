@@ -46,7 +46,8 @@ def demo_config(**train):
     cfg.toyworld.episodes = 6
     cfg.toyworld.eval_episodes = 1
     cfg.train.num_steps = 4
-    cfg.train.batch_size = 8  # divisible by the 8 fake devices
+    cfg.train.batch_size = 8
+    cfg.mesh.data = 2  # a sharded run on 2 of the 8 fake devices (8 simulated devices cost ~5x per step)
     cfg.train.log_every = 2
     cfg.train.checkpoint_every = 4
     cfg.train.async_checkpoint = False

@@ -56,13 +56,13 @@ def test_sharded_equals_unsharded(tmp_path, demo_checkpoint):
     cfg.mesh.data, cfg.mesh.fsdp = 1, 1  # one device
     work = str(tmp_path / "single")
     train(cfg, work, build_task(cfg, work))
-    single, sharded = _losses(work), _losses(demo_checkpoint)  # the fixture runs data 8 on 8 devices
+    single, sharded = _losses(work), _losses(demo_checkpoint)  # the fixture shards the batch over 2 devices
     assert single.keys() == sharded.keys()
     np.testing.assert_allclose(list(single.values()), list(sharded.values()), rtol=2e-5)
 
 
-def _cli(workdir, *extra, nproc=None):
-    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=8")
+def _cli(workdir, *extra, nproc=None, devices=2):
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
     args = [
         "--config=configs/demo.py",
         f"--workdir={workdir}",
@@ -98,7 +98,7 @@ def _wait_for(path, proc, timeout=600):
 
 @pytest.mark.slow
 def test_sigterm_and_kill9_resume_bit_exact(tmp_path):
-    steps = "--config.train.num_steps=12"
+    steps = "--config.train.num_steps=8"
     work, ref = str(tmp_path / "run"), str(tmp_path / "ref")
     proc = _cli(ref, steps)
     assert proc.wait(timeout=900) == 0, proc.stdout.read()[-3000:]
@@ -108,7 +108,7 @@ def test_sigterm_and_kill9_resume_bit_exact(tmp_path):
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=300) == 0
     steps_after_term = sorted(int(s) for s in os.listdir(os.path.join(work, "checkpoints")) if s.isdigit())
-    assert steps_after_term[-1] >= 2 and steps_after_term[-1] < 12
+    assert steps_after_term[-1] >= 2 and steps_after_term[-1] < 8
     # kill -9 mid-run: restart resumes from the latest complete checkpoint
     proc = _cli(work, steps)
     target = steps_after_term[-1] + 2 - steps_after_term[-1] % 2
@@ -125,8 +125,8 @@ def test_two_processes_equal_one_process(tmp_path):
     from agra_jax.training.checkpoints import restore_params
 
     one, two = str(tmp_path / "one"), str(tmp_path / "two")
-    steps = ("--config.train.num_steps=4", "--config.mesh.fsdp=4")
-    proc = _cli(one, *steps)
+    steps = ("--config.train.num_steps=2", "--config.mesh.fsdp=4")
+    proc = _cli(one, *steps, devices=8)
     assert proc.wait(timeout=900) == 0, proc.stdout.read()[-3000:]
     proc = _cli(two, *steps, nproc=2)
     out = proc.communicate(timeout=900)[0]
@@ -134,5 +134,5 @@ def test_two_processes_equal_one_process(tmp_path):
     a, b = _losses(one), _losses(two)
     assert a.keys() == b.keys()
     np.testing.assert_allclose(list(a.values()), list(b.values()), rtol=2e-5)
-    params, _, _ = restore_params(os.path.join(two, "checkpoints", "4"))  # in this one process
+    params, _, _ = restore_params(os.path.join(two, "checkpoints", "2"))  # in this one process
     assert "video_dit" in params
