@@ -3,7 +3,8 @@
     train    [--config=configs/demo.py] [--compare-torch]   step time, samples/s, TFLOP/step, MFU;
              --compare-torch: the same step in the PyTorch reference, last line ``speedup_vs_torch: X.XX``
     memory   [--config=configs/real.py] [--devices=8,32] [--remat=none,save_attn,...] [--no-compile]
-             AOT per-device memory of the train step on a mocked topology (fake CPU devices off-GPU)
+             AOT per-device memory of the train step on a mocked topology (fake CPU devices);
+             --real-devices: compile for the visible accelerators instead (on a GPU host)
     infer    [--config=...] [--batch-sizes=1,8]   latency of sample_actions (1 video pass + 4 action steps)
     data     [--config=...] [--num-workers=N] [--consume=SAMPLES_PER_S]   loader rate vs step consumption
     vae      [--config=...]                        VAE encode clips/s
@@ -40,6 +41,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--remat", default="none,save_attn,dots_no_batch,full", help="memory: video remat policies")
     p.add_argument("--per-device-batch", type=int, default=8, help="memory: batch per device")
     p.add_argument("--no-compile", action="store_true", help="memory: lower only")
+    p.add_argument("--real-devices", action="store_true", help="memory: use the visible accelerators, no mock")
     p.add_argument("--batch-sizes", default="1,8", help="infer: batch sizes")
     p.add_argument("--num-workers", type=int, default=0, help="data: loader workers")
     p.add_argument("--consume", type=float, default=None, help="data: step consumption in samples/s")
@@ -68,9 +70,11 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(name)s: %(message)s")
     if args.what == "memory":
         counts = [int(x) for x in args.devices.split(",") if x]
-        if len(counts) > 1:
+        if args.real_devices:
+            counts = counts[:0]
+        elif len(counts) > 1:
             return _memory_subprocesses(argv, counts)
-        if os.environ.get("JAX_PLATFORMS", "cpu") == "cpu":  # mock the topology with fake CPU devices
+        if counts:  # mock the topology with fake CPU devices
             os.environ["JAX_PLATFORMS"] = "cpu"
             flags = os.environ.get("XLA_FLAGS", "")
             os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={counts[0]}".strip()
