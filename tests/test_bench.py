@@ -1,6 +1,6 @@
 """Benchmark harness at tiny sizes: timing/override helpers, the agra_jax-vs-PyTorch step comparison
 (same weights, same inputs: equal losses), the train-step bench (FLOPs / MFU bookkeeping) and the AOT
-memory bench of the same step on the 8 fake devices (full remat needs less temporary memory), inference
+memory bench of the same step on the fixture's 2-device mesh (full remat needs less temporary memory), inference
 latency rows and the loader-vs-consumption ratio. The benchmark runs themselves are not tests."""
 
 from __future__ import annotations
@@ -64,17 +64,17 @@ def test_bench_train_flops_mfu_and_memory(tmp_path):
     r = bench_train(cfg, workdir=str(tmp_path), warmup=1, iters=2, compile_options=FAST)
     print(f"\n{format_train(r)}")
     flops = build_task(cfg, str(tmp_path)).flops_per_step(8)
-    assert r["batch_size"] == 8 and r["n_devices"] == 8
+    assert r["batch_size"] == 8 and r["n_devices"] == cfg.mesh.data == 2  # the demo fixture's mesh
     assert r["tflop_per_step"] == pytest.approx(flops / 1e12) and flops > 0
     assert r["samples_per_s"] == pytest.approx(8 / r["step"]["median_s"])
-    assert r["tflops_per_device"] == pytest.approx(flops / r["step"]["median_s"] / 8 / 1e12)
+    assert r["tflops_per_device"] == pytest.approx(flops / r["step"]["median_s"] / 2 / 1e12)
     assert r["mfu"] == pytest.approx(r["tflops_per_device"] / 0.5)
     assert r["loss"] == r["loss"] and r["compile_s"] > 0  # finite loss, compile timed
 
-    # The same step (batch 8 on the 8 fake devices), abstract inputs, full remat: less temporary memory.
-    (row,) = bench_memory(cfg, remat=("full",), per_device_batch=1, workdir=str(tmp_path), compile_options=FAST)
+    # The same step (batch 8 on the 2-device mesh), abstract inputs, full remat: less temporary memory.
+    (row,) = bench_memory(cfg, remat=("full",), per_device_batch=4, workdir=str(tmp_path), compile_options=FAST)
     print(format_memory([row]))
-    assert row["n_devices"] == 8 and row["batch_size"] == 8
+    assert row["n_devices"] == 2 and row["batch_size"] == 8
     assert 0 < row["temp_gb"] < r["temp_gb"], (row["temp_gb"], r["temp_gb"])
     assert row["peak_gb"] > row["state_gb"] > 0 and row["fits_80gb"]
 

@@ -48,15 +48,15 @@ def bench_memory(
     from agra_jax.training.step import make_train_step
     from agra_jax.training.task import build_task
 
-    n = jax.device_count()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         workdir = workdir or tmp
         config = ensure_bench_data(config, workdir)
-        with config.unlocked():
-            config.train.batch_size = per_device_batch * n
         rules = _rules(config)
         mesh = mesh_lib.make_mesh((config.mesh.data, config.mesh.fsdp, config.mesh.tensor, config.mesh.context))
+        n = mesh.devices.size  # the mesh may use fewer than all devices
+        with config.unlocked():
+            config.train.batch_size = per_device_batch * n
         sample = None
         for policy in remat:
             with config.unlocked():

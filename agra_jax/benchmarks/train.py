@@ -44,6 +44,7 @@ def bench_train(
         task = build_task(config, workdir)
         rules = _rules(config)
         mesh = mesh_lib.make_mesh((config.mesh.data, config.mesh.fsdp, config.mesh.tensor, config.mesh.context))
+        n_dev = mesh.devices.size  # the mesh may use fewer than all devices
         b = int(config.train.batch_size)
         shards = mesh.shape["data"] * mesh.shape["fsdp"]
         if b % shards:
@@ -84,7 +85,7 @@ def bench_train(
         "config": config.name,
         "backend": jax.default_backend(),
         "device_kind": jax.devices()[0].device_kind,
-        "n_devices": jax.device_count(),
+        "n_devices": n_dev,
         "batch_size": b,
         "latent_grid": tuple(task.latent_grid),
         "lower_s": lower_s,
@@ -94,7 +95,7 @@ def bench_train(
         "peak_tflops": peak,
         "temp_gb": None if mem is None else mem.temp_size_in_bytes / 1e9,
         "peak_memory_gb": peak_memory_gb(),
-        **throughput(timing["median_s"], b, flops, jax.device_count(), peak),
+        **throughput(timing["median_s"], b, flops, n_dev, peak),
     }
 
 
