@@ -54,6 +54,7 @@ def test_compare_torch_same_loss_and_speedup_line():
     assert re.fullmatch(r"speedup_vs_torch: \d+\.\d\d", format_compare(r).splitlines()[-1])
 
 
+@pytest.mark.slow  # two compiles of the whole demo step (VAE, targets, model, optimiser)
 def test_bench_train_flops_mfu_and_memory(tmp_path):
     from agra_jax.benchmarks.memory import bench_memory, format_memory
     from agra_jax.benchmarks.train import bench_train, format_train
