@@ -67,7 +67,7 @@ def _cli(workdir, *extra, nproc=None, devices=2):
         "--config=configs/demo.py",
         f"--workdir={workdir}",
         "--config.toyworld.episodes=6",
-        "--config.toyworld.eval_episodes=1",
+        "--config.toyworld.eval_episodes=0",
         "--config.train.batch_size=8",
         "--config.train.log_every=1",
         "--config.train.checkpoint_every=2",

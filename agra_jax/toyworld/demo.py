@@ -104,7 +104,10 @@ def evaluate(
 
 
 def evaluate_demo(config, workdir: str) -> dict:
+    """Closed-loop evaluation after training (``toyworld.eval_episodes=0`` skips it)."""
     t = config.toyworld
+    if t.eval_episodes <= 0:
+        return {}
     out = os.path.join(workdir, "eval")
     report = evaluate(workdir, list(t.eval_splits), t.eval_episodes, out, seed=t.eval_seed, execute=t.execute_steps)
     print(f"plots and report: {out}/ (rollouts_<split>.png, eval.json); metrics: {workdir}/metrics.jsonl")
