@@ -55,7 +55,7 @@ def test_checkpoint_was_sharded_and_restores_on_one_device(demo_checkpoint):
     with open(os.path.join(step, "params", "_sharding")) as fh:
         shardings = [json.loads(v) for v in json.load(fh).values()]
     devices = {d["id"] for s in shardings for d in np.asarray(s["device_mesh"]["mesh"]).ravel()}
-    assert jax.device_count() == 8 and len(devices) == 8  # saved from an 8-device mesh
+    assert len(devices) == 2  # saved from the fixture's 2-device mesh (of 8 fake devices)
     params, _, _ = restore_params(step)
     assert {len(x.sharding.device_set) for x in jax.tree_util.tree_leaves(params)} == {1}
 
