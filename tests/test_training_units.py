@@ -149,3 +149,16 @@ def test_video_dit_flops_match_xla_cost_analysis():
     xla = xla[0] if isinstance(xla, list) else xla
     analytic = video_dit_forward(cfg, (3, 12, 20), 7)
     assert 0.85 < analytic / xla["flops"] < 1.15, (analytic, xla["flops"])
+
+
+def test_indivisible_dims_are_replicated_not_split():
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    from agra_jax.training.mesh import fit_to_shapes, make_mesh
+
+    mesh = make_mesh((2, 4, 1, 1))
+    tree = {"a": jax.ShapeDtypeStruct((26, 8), jnp.float32), "b": jax.ShapeDtypeStruct((8, 6), jnp.float32)}
+    sh = {k: NamedSharding(mesh, PartitionSpec("fsdp", None)) for k in tree}
+    fitted = fit_to_shapes(tree, sh)
+    assert fitted["a"].spec == PartitionSpec(None, None)  # 26 % 4 != 0 -> replicated
+    assert fitted["b"].spec == PartitionSpec("fsdp", None)
