@@ -31,6 +31,10 @@ def main(argv: list[str]) -> None:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     if _WORKDIR.value is None:
         raise app.UsageError("--workdir is required")
+    from absl import logging as absl_logging
+
+    if flags.FLAGS["verbosity"].using_default_value:  # orbax/grain INFO lines would drown the progress bar
+        absl_logging.set_verbosity(absl_logging.WARNING)
     from agra_jax.training import multihost
 
     multihost.initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)

@@ -62,7 +62,12 @@ def test_sharded_equals_unsharded(tmp_path, demo_checkpoint):
 
 
 def _cli(workdir, *extra, nproc=None, devices=2):
-    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+    env = dict(
+        os.environ,
+        JAX_PLATFORMS="cpu",
+        XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+        PYTHON=sys.executable,
+    )
     args = [
         "--config=configs/demo.py",
         f"--workdir={workdir}",
@@ -82,14 +87,23 @@ def _cli(workdir, *extra, nproc=None, devices=2):
         cmd = ["bash", "launch/local.sh", str(nproc), "4", *args]
     else:
         cmd = [sys.executable, "-m", "agra_jax.train", *args]
-    return subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    # Output goes to a file: a pipe nobody reads fills up and blocks the child's logging threads.
+    log = open(f"{workdir}.log", "a")
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT, text=True)
+    proc.log_path = log.name
+    return proc
+
+
+def _tail(proc) -> str:
+    with open(proc.log_path) as fh:
+        return fh.read()[-3000:]
 
 
 def _wait_for(path, proc, timeout=600):
     t0 = time.time()
     while not os.path.exists(path):
         if proc.poll() is not None:
-            raise AssertionError(f"training exited early:\n{proc.stdout.read()[-3000:]}")
+            raise AssertionError(f"training exited early:\n{_tail(proc)}")
         if time.time() - t0 > timeout:
             proc.kill()
             raise AssertionError(f"timed out waiting for {path}")
@@ -101,7 +115,7 @@ def test_sigterm_and_kill9_resume_bit_exact(tmp_path):
     steps = "--config.train.num_steps=8"
     work, ref = str(tmp_path / "run"), str(tmp_path / "ref")
     proc = _cli(ref, steps)
-    assert proc.wait(timeout=900) == 0, proc.stdout.read()[-3000:]
+    assert proc.wait(timeout=900) == 0, _tail(proc)
     # SIGTERM after the first checkpoint: the process checkpoints where it is and exits cleanly
     proc = _cli(work, steps)
     _wait_for(os.path.join(work, "checkpoints", "2", "params"), proc)
@@ -116,7 +130,7 @@ def test_sigterm_and_kill9_resume_bit_exact(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=60)
     proc = _cli(work, steps)
-    assert proc.wait(timeout=900) == 0, proc.stdout.read()[-3000:]
+    assert proc.wait(timeout=900) == 0, _tail(proc)
     assert _losses(work) == _losses(ref)
 
 
@@ -127,10 +141,9 @@ def test_two_processes_equal_one_process(tmp_path):
     one, two = str(tmp_path / "one"), str(tmp_path / "two")
     steps = ("--config.train.num_steps=2", "--config.mesh.fsdp=4")
     proc = _cli(one, *steps, devices=8)
-    assert proc.wait(timeout=900) == 0, proc.stdout.read()[-3000:]
+    assert proc.wait(timeout=900) == 0, _tail(proc)
     proc = _cli(two, *steps, nproc=2)
-    out = proc.communicate(timeout=900)[0]
-    assert proc.returncode == 0, out[-3000:]
+    assert proc.wait(timeout=900) == 0, _tail(proc)
     a, b = _losses(one), _losses(two)
     assert a.keys() == b.keys()
     np.testing.assert_allclose(list(a.values()), list(b.values()), rtol=2e-5)

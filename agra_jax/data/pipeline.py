@@ -17,10 +17,13 @@ instructions are computed once offline (``python -m agra_jax.data.embed_text``) 
 device-resident table ``[num_instructions, 512, 100352]`` (bf16: ~100 MB per instruction); the jitted step
 gathers ``table[instruction_id]`` on device, so no embedding crosses host->device per sample.
 
-Sharding and order: each source's windows are permuted with ``seed`` and process ``i`` of ``n`` keeps
-``perm[i::n]`` (disjoint shards whose union is the epoch); each shard is reshuffled every epoch
-(``MapDataset.shuffle`` before ``repeat``), the sources are mixed by weight (``MapDataset.mix``), decoded
-lazily in ``map`` and batched. Everything is a function of the seed, so the iterator state is a counter:
+Sharding and order: each source's windows are permuted with ``seed``, reshuffled every epoch
+(``MapDataset.shuffle`` before ``repeat``), mixed by weight (``MapDataset.mix``) into one global stream
+that does not depend on the process count; process ``i`` of ``n`` keeps rows ``[i L, (i+1) L)`` of every
+block of ``n L`` (:class:`BlockShard`, ``L`` = per-process batch), so the global batches -- and the losses --
+are the same for 1 process or ``n`` (disjoint rows whose union is the stream); samples are decoded lazily
+in ``map``, only by the process that owns them, and batched. Everything is a function of the seed, so the
+iterator state is a counter:
 ``it.get_state()``/``it.set_state()``, or orbax via ``grain.checkpoint.CheckpointSave(it)`` /
 ``CheckpointRestore(it)`` (see ``save_iterator_state``).
 """
@@ -157,18 +160,44 @@ def shard_windows(windows: np.ndarray, *, seed: int, process_index: int, process
     return windows[perm[process_index::process_count]]
 
 
-def source_datasets(mix: Mixture, *, seed: int, process_index: int, process_count: int) -> list[grain.MapDataset]:
-    """Per source: the process's shard, reshuffled each epoch, repeated forever, decoded lazily."""
+def source_datasets(mix: Mixture, *, seed: int) -> list[grain.MapDataset]:
+    """Per source: all windows in a seeded permutation, reshuffled each epoch, repeated, decoded lazily."""
     out = []
     for i, src in enumerate(mix.sources):
-        shard = shard_windows(
-            window_index(src, mix.positions[i]), seed=seed + i, process_index=process_index, process_count=process_count
-        )
-        if len(shard) == 0:
-            raise DataError(f"source {src.name}: no windows for process {process_index} of {process_count}")
-        ds = grain.MapDataset.source(shard).shuffle(seed=seed + 1000 + i).repeat(None)
+        windows = shard_windows(window_index(src, mix.positions[i]), seed=seed + i, process_index=0, process_count=1)
+        if len(windows) == 0:
+            raise DataError(f"source {src.name}: no windows")
+        ds = grain.MapDataset.source(windows).shuffle(seed=seed + 1000 + i).repeat(None)
         out.append(ds.random_map(_MakeWindow(mix, i), seed=seed + 2000 + i))
     return out
+
+
+class BlockShard(grain.MapDataset):
+    """Process ``i`` of ``n``'s rows of the global stream: element ``k`` is global element
+    ``(k // L * n + i) * L + k % L`` (``L`` = per-process batch). Global batch ``g`` is therefore rows
+    ``[g n L, (g + 1) n L)`` of one process-independent stream, split in process order: the same global
+    batches for any process count, and each process decodes only its own rows."""
+
+    def __init__(self, parent: grain.MapDataset, local_batch: int, process_index: int, process_count: int):
+        super().__init__(parent)
+        if not 0 <= process_index < process_count:
+            raise DataConfigError(f"process_index {process_index} not in [0, {process_count})")
+        self._local, self._index, self._count = local_batch, process_index, process_count
+
+    def __len__(self) -> int:
+        return len(self._parent) // (self._local * self._count) * self._local
+
+    def _global(self, k: int) -> int:
+        g, r = divmod(k, self._local)
+        return (g * self._count + self._index) * self._local + r
+
+    def __getitem__(self, index):
+        if isinstance(index, slice):
+            return self.slice(index)
+        return self._parent[self._global(index)]
+
+    def __str__(self) -> str:
+        return f"BlockShard(local={self._local}, process={self._index}/{self._count})"
 
 
 def make_train_iterator(
@@ -177,9 +206,10 @@ def make_train_iterator(
     """An endless, resumable grain iterator of batches in the contract above (numpy)."""
     mix = open_mixture(data_config)
     cfg = mix.config
-    datasets = source_datasets(mix, seed=seed, process_index=process_index, process_count=process_count)
+    datasets = source_datasets(mix, seed=seed)
     weights = [s.weight for s in cfg.sources]
     ds = datasets[0] if len(datasets) == 1 else grain.MapDataset.mix(datasets, weights=weights)
+    ds = BlockShard(ds, batch_size_per_process, process_index, process_count)
     it_ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=cfg.read_threads, prefetch_buffer_size=cfg.prefetch))
     it_ds = it_ds.batch(batch_size_per_process, drop_remainder=True)
     if cfg.num_workers > 0:

@@ -60,6 +60,7 @@ def build_state_fns(task, config, mesh):
     abstract_boxed = jax.eval_shape(boxed_state, rng)
     with nn.logical_axis_rules(rules):
         state_shardings = nn.logical_to_mesh_sharding(nn.get_partition_spec(abstract_boxed), mesh, rules)
+    state_shardings = mesh_lib.fit_to_shapes(mesh_lib.unbox(abstract_boxed), state_shardings)
     abstract_state = jax.tree_util.tree_map(
         lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), mesh_lib.unbox(abstract_boxed), state_shardings
     )
@@ -73,7 +74,7 @@ def build_state_fns(task, config, mesh):
 
 def _frozen_shardings(frozen, mesh, rules):
     specs = nn.get_partition_spec(frozen)
-    return nn.logical_to_mesh_sharding(specs, mesh, rules)
+    return mesh_lib.fit_to_shapes(mesh_lib.unbox(frozen), nn.logical_to_mesh_sharding(specs, mesh, rules))
 
 
 def global_batch(local: dict[str, np.ndarray], sharding: NamedSharding) -> dict[str, jax.Array]:

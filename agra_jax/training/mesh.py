@@ -66,6 +66,24 @@ def make_mesh(sizes: Sequence[int] = (-1, 1, 1, 1), devices: Sequence[jax.Device
     return jax.make_mesh(shape, MESH_AXES, axis_types=(AxisType.Auto,) * len(MESH_AXES), devices=devices)
 
 
+def fit_to_shapes(abstract_tree, shardings):
+    """Replicate any array dimension its sharding would split unevenly (e.g. a 26-wide tiny layer on
+    fsdp=4); every other dimension keeps its mesh axes. Leaves are matched by tree position."""
+
+    def fit(leaf, sharding):
+        if not isinstance(sharding, NamedSharding):
+            return sharding
+        spec = list(sharding.spec) + [None] * (len(leaf.shape) - len(sharding.spec))
+        for dim, axes in enumerate(spec[: len(leaf.shape)]):
+            names = axes if isinstance(axes, tuple) else (axes,) if axes else ()
+            size = int(np.prod([sharding.mesh.shape[a] for a in names])) if names else 1
+            if leaf.shape[dim] % size:
+                spec[dim] = None
+        return NamedSharding(sharding.mesh, PartitionSpec(*spec[: len(leaf.shape)]))
+
+    return jax.tree_util.tree_map(fit, abstract_tree, shardings)
+
+
 def logical_shardings(abstract_tree, mesh: Mesh, rules=DEFAULT_RULES):
     """NamedShardings for a (boxed, from ``eval_shape(init)``) tree of ``nn.Partitioned`` leaves."""
     specs = nn.get_partition_spec(abstract_tree)
