@@ -44,8 +44,7 @@ def bench_memory(
     "argument_gb", "output_gb", "alias_gb", "temp_gb", "peak_gb", "fits_80gb"}`` (per device)."""
     from agra_jax.training import mesh as mesh_lib
     from agra_jax.training.frozen import init_frozen
-    from agra_jax.training.loop import _frozen_shardings, _rules, build_state_fns
-    from agra_jax.training.step import make_train_step
+    from agra_jax.training.loop import _frozen_shardings, _rules, build_state_fns, jit_train_step
     from agra_jax.training.task import build_task
 
     rows = []
@@ -74,13 +73,7 @@ def bench_memory(
                     k: jax.ShapeDtypeStruct((config.train.batch_size, *v.shape[1:]), v.dtype, sharding=batch_sh)
                     for k, v in sample.items()
                 }
-                step = make_train_step(task.loss_fn, tx, labels, schedules, config.train.ema_decay)
-                jitted = jax.jit(
-                    step,
-                    in_shardings=(state_sh, frozen_sh, batch_sh),
-                    out_shardings=(state_sh, None),
-                    donate_argnums=(0,),
-                )
+                jitted = jit_train_step(task, config, tx, labels, schedules, state_sh, frozen_sh, batch_sh)
                 t0 = time.perf_counter()
                 lowered = jitted.lower(abstract_state, frozen, batch)
                 row: dict[str, Any] = {

@@ -32,9 +32,8 @@ def bench_train(
     ``compile_options`` go to XLA (tests pass fast ones).
     """
     from agra_jax.training import mesh as mesh_lib
-    from agra_jax.training.loop import _frozen_shardings, _rules, build_state_fns, global_batch
+    from agra_jax.training.loop import _frozen_shardings, _rules, build_state_fns, global_batch, jit_train_step
     from agra_jax.training.metrics import peak_memory_gb, peak_tflops_per_device, throughput
-    from agra_jax.training.step import make_train_step
     from agra_jax.training.task import build_task
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -57,13 +56,7 @@ def bench_train(
             state = init(jax.random.PRNGKey(config.train.seed))
             batch_sh = NamedSharding(mesh, PartitionSpec(("data", "fsdp")))
             batch = global_batch(next(task.data_iterator(b, 0, 1)), batch_sh)
-            step_fn = make_train_step(task.loss_fn, tx, labels, schedules, config.train.ema_decay)
-            jitted = jax.jit(
-                step_fn,
-                in_shardings=(state_sh, frozen_sh, batch_sh),
-                out_shardings=(state_sh, None),
-                donate_argnums=(0,),
-            )
+            jitted = jit_train_step(task, config, tx, labels, schedules, state_sh, frozen_sh, batch_sh)
             t0 = time.perf_counter()
             lowered = jitted.lower(state, frozen, batch)
             lower_s = time.perf_counter() - t0

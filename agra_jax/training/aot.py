@@ -14,8 +14,7 @@ import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
 from agra_jax.models import target_encoders, vae
-from agra_jax.training.loop import _rules, build_state_fns
-from agra_jax.training.step import make_train_step
+from agra_jax.training.loop import _rules, build_state_fns, jit_train_step
 
 
 def abstract_frozen(task) -> tuple[dict, dict]:
@@ -57,10 +56,7 @@ def lower_train_step(task, config, mesh):
         frozen_sh = nn.logical_to_mesh_sharding(frozen_specs, mesh, rules)
         batch_sh = NamedSharding(mesh, PartitionSpec(("data", "fsdp")))
         batch = abstract_batch(task, config.train.batch_size)
-        step = make_train_step(task.loss_fn, tx, labels, schedules, config.train.ema_decay)
-        jitted = jax.jit(
-            step, in_shardings=(state_sh, frozen_sh, batch_sh), out_shardings=(state_sh, None), donate_argnums=(0,)
-        )
+        jitted = jit_train_step(task, config, tx, labels, schedules, state_sh, frozen_sh, batch_sh)
         lowered = jitted.lower(abstract_state, frozen, batch)
     count = lambda tree: int(sum(np.prod(x.shape) for x in jax.tree_util.tree_leaves(tree)))  # noqa: E731
     info = {

@@ -77,6 +77,18 @@ def _frozen_shardings(frozen, mesh, rules):
     return mesh_lib.fit_to_shapes(mesh_lib.unbox(frozen), nn.logical_to_mesh_sharding(specs, mesh, rules))
 
 
+def jit_train_step(task, config, tx, labels, schedules, state_sh, frozen_sh, batch_sh, *, options=None):
+    """The one jitted train step: explicit in/out shardings, the state donated (loop, AOT, benchmarks)."""
+    step_fn = make_train_step(task.loss_fn, tx, labels, schedules, config.train.ema_decay)
+    return jax.jit(
+        step_fn,
+        in_shardings=(state_sh, frozen_sh, batch_sh),
+        out_shardings=(state_sh, None),
+        donate_argnums=(0,),
+        compiler_options=options,
+    )
+
+
 def global_batch(local: dict[str, np.ndarray], sharding: NamedSharding) -> dict[str, jax.Array]:
     """Assemble the global batch from each process's local slice (leading axis = batch)."""
     return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v)) for k, v in local.items()}
@@ -120,13 +132,16 @@ def train(config, workdir: str, task) -> dict[str, Any]:
             start = 0
 
         batch_sharding = NamedSharding(mesh, PartitionSpec(batch_axes))
-        step_fn = make_train_step(task.loss_fn, tx, labels, schedules, config.train.ema_decay)
-        jit_step = jax.jit(
-            step_fn,
-            in_shardings=(state_shardings, frozen_sh, batch_sharding),
-            out_shardings=(state_shardings, None),
-            donate_argnums=(0,),
-            compiler_options=compiler_options(config),
+        jit_step = jit_train_step(
+            task,
+            config,
+            tx,
+            labels,
+            schedules,
+            state_shardings,
+            frozen_sh,
+            batch_sharding,
+            options=compiler_options(config),
         )
         flops = task.flops_per_step(config.train.batch_size)
         peak = peak_tflops_per_device(config.train.peak_tflops)
