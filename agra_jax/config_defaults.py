@@ -38,6 +38,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.model.text_dropout = 0.0
     c.model.video_dtype = "bfloat16"
     c.model.video_remat = "save_attn"
+    c.model.video_scan_unroll = 1  # layers per scan iteration (num_layers unrolls fully: small models on CPU)
     c.model.head_dtype = "bfloat16"
     c.model.head_remat = "none"
     c.model.attention_impl = "auto"

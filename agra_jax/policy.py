@@ -186,7 +186,9 @@ class Policy:
 
         return jax.jit(run)
 
-    def sample_normalized(self, obs: dict, *, action_noise, video_noise) -> np.ndarray:
+    def checked_inputs(self, obs: dict, action_noise, video_noise) -> tuple[dict, Any]:
+        """``(normalized_inputs(obs), text_rows(obs))`` after checking the noise and text batch shapes
+        (shared with :class:`agra_jax.torch_ref.policy.TorchPolicy`)."""
         x = self.normalized_inputs(obs)
         b = x["image"].shape[0]
         if tuple(np.shape(action_noise)) != self.action_noise_shape(b):
@@ -196,6 +198,10 @@ class Policy:
         text = self.text_rows(obs)
         if text.shape[0] != b:
             raise ValueError(f"{text.shape[0]} instructions for a batch of {b} images")
+        return x, text
+
+    def sample_normalized(self, obs: dict, *, action_noise, video_noise) -> np.ndarray:
+        x, text = self.checked_inputs(obs, action_noise, video_noise)
         out = self._sample(
             self.params,
             self.vae_params,

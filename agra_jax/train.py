@@ -35,6 +35,8 @@ def main(argv: list[str]) -> None:
 
     if flags.FLAGS["verbosity"].using_default_value:  # orbax/grain INFO lines would drown the progress bar
         absl_logging.set_verbosity(absl_logging.WARNING)
+        logging.getLogger().setLevel(logging.WARNING)  # libraries on the std logger (orbax) inherit the root's
+        logging.getLogger("agra_jax").setLevel(logging.INFO)
     from agra_jax.training import multihost
 
     multihost.initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)

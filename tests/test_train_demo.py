@@ -134,12 +134,11 @@ def test_sigterm_and_kill9_resume_bit_exact(tmp_path):
     assert _losses(work) == _losses(ref)
 
 
-@pytest.mark.skipif(
-    os.environ.get("AGRA_MULTIPROCESS_TESTS") != "1",
-    reason="timing-sensitive on a loaded 2-core machine (gloo context set-up times out after 30 s when one "
-    "process compiles while the other hits the XLA cache); run with AGRA_MULTIPROCESS_TESTS=1",
-)
+@pytest.mark.slow
 def test_two_processes_equal_one_process(tmp_path):
+    """2 processes x 4 fake devices (gloo) == 1 process x 8 devices. The processes meet at a
+    coordination-service barrier after compiling (``multihost.barrier``), so a peer that compiles
+    slowly on a loaded machine no longer trips gloo's 30 s context set-up timeout."""
     from agra_jax.training.checkpoints import restore_params
 
     one, two = str(tmp_path / "one"), str(tmp_path / "two")

@@ -101,6 +101,57 @@ def test_nonfinite_guard_skips_exactly_one_update():
     assert int(state.nonfinite_total) == 1
 
 
+class _NaNAfterTask:
+    """A minimal task for :func:`agra_jax.training.loop.train` whose batches turn NaN from ``nan_from`` on."""
+
+    freeze_backbone = False
+    stats: dict = {}
+
+    def __init__(self, nan_from: int):
+        self.nan_from = nan_from
+
+    def init_params(self, rng):
+        return _params()
+
+    def init_frozen(self):
+        return {}
+
+    def load_initial_params(self, state):
+        return state
+
+    def loss_fn(self, params, frozen, batch, rng):
+        return _loss(params, frozen, batch, rng)
+
+    def data_iterator(self, local_batch, process_index, process_count):
+        i = 0
+        while True:
+            b = _batch(i, nan=i >= self.nan_from)
+            yield {k: np.repeat(np.asarray(v)[:1], local_batch, 0) for k, v in b.items()}
+            i += 1
+
+    def flops_per_step(self, global_batch):
+        return 0.0
+
+    def after_training(self, last):
+        pass
+
+
+def test_loop_aborts_on_consecutive_nonfinite_steps_between_log_steps(tmp_path):
+    from agra_jax.config_defaults import base_config
+    from agra_jax.training.loop import NonFiniteAbort, train
+
+    config = base_config()
+    config.train.update(
+        num_steps=50, batch_size=8, log_every=100, checkpoint_every=100, max_nonfinite=3, tensorboard=False
+    )
+    config.train.compilation_cache = ""
+    config.optim.update(video_lr=1e-2, action_lr=1e-2, weight_decay_video=0.0, weight_decay_action=0.0)
+    # Steps 1-4 are finite, 5, 6, 7 are not: the streak reaches 3 at step 7, long before a log step.
+    with pytest.raises(NonFiniteAbort, match="3 consecutive non-finite steps at step 7"):
+        train(config, str(tmp_path), _NaNAfterTask(nan_from=4))
+    assert not (tmp_path / "checkpoints" / "50").exists()
+
+
 def test_checkpoint_restores_onto_another_mesh(tmp_path):
     from jax.sharding import NamedSharding, PartitionSpec
 

@@ -53,7 +53,12 @@ def diffusers_timesteps(t: jax.Array, dim: int, shift: float = 1.0, max_period: 
 
 
 class EmbodimentLinear(nn.Module):
-    """GR00T ``CategorySpecificLinear``: ``x @ kernel[id] + bias[id]``, ``kernel [E, in, out]``."""
+    """GR00T ``CategorySpecificLinear``: ``x @ kernel[id] + bias[id]``, ``kernel [E, in, out]``.
+
+    Init ``N(0, 1/in)``. GR00T draws ``0.02 N(0, 1)``, which at its widths (1024-1536) is about
+    ``0.6-0.8 / sqrt(in)``; at small widths the fixed 0.02 shrinks the signal by ~10x per layer and the
+    head barely trains (measured on the toy world: action loss 1.55 -> 1.38 in 400 head-only steps).
+    """
 
     features: int
     num_embodiments: int
@@ -61,7 +66,7 @@ class EmbodimentLinear(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, embodiment_id: jax.Array) -> jax.Array:
-        init = nn.initializers.normal(0.02)
+        init = nn.initializers.variance_scaling(1.0, "fan_in", "normal", in_axis=-2, out_axis=-1, batch_axis=(0,))
         kernel = self.param(
             "kernel",
             nn.with_logical_partitioning(init, ("embodiment", "embed", "mlp")),

@@ -40,6 +40,7 @@ class VideoDiTConfig:
     dtype: str = "float32"  # compute dtype: float32 | bfloat16
     remat: str = "none"  # one of layers.REMAT_POLICIES
     attention_impl: str = "xla"  # xla | cudnn | auto
+    scan_unroll: int = 1  # layers per iteration of the layer scan (num_layers: straight-line code)
 
     @property
     def hidden_size(self) -> int:
@@ -74,6 +75,8 @@ class VideoDiTConfig:
             fail("remat", f"{self.remat!r} unknown; choose one of {REMAT_POLICIES}")
         if self.attention_impl not in ("xla", "cudnn", "auto"):
             fail("attention_impl", f"{self.attention_impl!r}: use 'xla', 'cudnn' or 'auto'")
+        if not 1 <= self.scan_unroll <= self.num_layers:
+            fail("scan_unroll", f"must be in [1, num_layers={self.num_layers}], got {self.scan_unroll}")
         if self.adaln_lora_dim <= 0:
             fail("adaln_lora_dim", "must be positive (Cosmos-Predict2.5 always uses adaLN-LoRA)")
         return self

@@ -330,12 +330,41 @@ def _tiny() -> WAMConfig:
     )
 
 
+def _toy() -> WAMConfig:
+    """The CPU toy-world demo: ``tiny``'s depth at width 64 on both sides (the head is cheap next to
+    the VAE; at the parity-test widths of ``tiny`` it learns too slowly for a 10-minute run)."""
+    video = video_dit_config("tiny", num_layers=8, num_heads=4, head_dim=16)
+    return WAMConfig(
+        video=video,
+        action=ActionDiTConfig(
+            num_blocks=4,
+            num_heads=4,
+            head_dim=16,
+            cross_attention_dim=video.hidden_size,
+            timestep_channels=32,
+            output_dim=64,
+            state_hidden=64,
+            decoder_hidden=64,
+            max_state_dim=8,
+            max_action_dim=8,
+            action_horizon=16,
+            num_embodiments=2,
+            num_future_tokens=2,
+            max_seq_len=16,
+        ),
+        bridge=BridgeConfig(width=video.hidden_size, num_layers=2, num_heads=4, head_dim=16, single_layer=2),
+        agra_layers=(2,),
+        target_dim=20,
+        projector_dim=64,
+    )
+
+
 def _sim() -> WAMConfig:
     """RoboCasa GR1 (29-DoF state and action, padded to 64 / 32): K = 16."""
     return WAMConfig(action=ActionDiTConfig(action_horizon=16))
 
 
-PRESETS = {"real": _real, "sim": _sim, "tiny": _tiny}
+PRESETS = {"real": _real, "sim": _sim, "tiny": _tiny, "toy": _toy}
 
 # Paper variants (appendix B ablations + AGRA layer / target / bridge studies), paper layer indices.
 VARIANTS: dict[str, dict[str, Any]] = {

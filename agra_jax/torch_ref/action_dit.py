@@ -34,7 +34,8 @@ class CategorySpecificLinear(nn.Module):
 
     def __init__(self, num_categories: int, input_dim: int, hidden_dim: int):
         super().__init__()
-        self.W = nn.Parameter(0.02 * torch.randn(num_categories, input_dim, hidden_dim))
+        # N(0, 1/in) as the JAX twin (GR00T's fixed 0.02 starves small widths; see EmbodimentLinear).
+        self.W = nn.Parameter(torch.randn(num_categories, input_dim, hidden_dim) / math.sqrt(input_dim))
         self.b = nn.Parameter(torch.zeros(num_categories, hidden_dim))
 
     def forward(self, x: torch.Tensor, cat_ids: torch.Tensor) -> torch.Tensor:

@@ -93,6 +93,7 @@ class TorchPolicy:
     video_noise_shape = Policy.video_noise_shape
     example_observation = Policy.example_observation
     normalized_inputs = Policy.normalized_inputs
+    checked_inputs = Policy.checked_inputs
     unnormalize = Policy.unnormalize
 
     def __init__(self, model: WorldActionModel, vae, text_table: np.ndarray, meta: dict, device: str = "cpu"):
@@ -140,15 +141,7 @@ class TorchPolicy:
 
     @torch.no_grad()
     def sample_normalized(self, obs: dict, *, action_noise, video_noise) -> np.ndarray:
-        x = self.normalized_inputs(obs)
-        b = x["image"].shape[0]
-        if tuple(np.shape(action_noise)) != self.action_noise_shape(b):
-            raise ValueError(f"action_noise shape {np.shape(action_noise)} != {self.action_noise_shape(b)}")
-        if tuple(np.shape(video_noise)) != self.video_noise_shape(b):
-            raise ValueError(f"video_noise shape {np.shape(video_noise)} != {self.video_noise_shape(b)}")
-        text = self.text_rows(obs)
-        if text.shape[0] != b:
-            raise ValueError(f"{text.shape[0]} instructions for a batch of {b} images")
+        x, text = self.checked_inputs(obs, action_noise, video_noise)
         out = self.model.sample_actions(
             self.encode(x["image"]),
             self._t(text),

@@ -45,10 +45,9 @@ def prepare_toyworld_data(config, workdir: str) -> None:
         data["stats_path"] = ""
         data["sources"] = [dict(s, path=s["path"].replace("{workdir}", workdir)) for s in data["sources"]]
         save_stats(stats_path, mixture_stats(data))
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
+    from agra_jax.training.multihost import barrier
 
-        multihost_utils.sync_global_devices("toyworld data ready")
+    barrier("toyworld data ready")
 
 
 class ClosedLoopPolicy:

@@ -22,6 +22,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 from agra_jax.training import mesh as mesh_lib
 from agra_jax.training.checkpoints import Checkpointer, PreemptionFlag
 from agra_jax.training.metrics import MetricWriter, Progress, peak_memory_gb, peak_tflops_per_device, throughput
+from agra_jax.training.multihost import barrier
 from agra_jax.training.optim import make_optimizer, param_labels
 from agra_jax.training.step import init_train_state, make_train_step
 
@@ -89,6 +90,13 @@ def jit_train_step(task, config, tx, labels, schedules, state_sh, frozen_sh, bat
     )
 
 
+def _check_nonfinite(streak: jax.Array | None, step: int, max_nonfinite: int) -> None:
+    if streak is not None and int(streak) >= max_nonfinite:
+        raise NonFiniteAbort(
+            f"{int(streak)} consecutive non-finite steps at step {step} (train.max_nonfinite={max_nonfinite})"
+        )
+
+
 def global_batch(local: dict[str, np.ndarray], sharding: NamedSharding) -> dict[str, jax.Array]:
     """Assemble the global batch from each process's local slice (leading axis = batch)."""
     return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v)) for k, v in local.items()}
@@ -154,13 +162,22 @@ def train(config, workdir: str, task) -> dict[str, Any]:
         step = start
         timer = time.perf_counter()
         steps_since_log = 0
+        pending_streak = None
         try:
             while step < config.train.num_steps:
                 if config.train.profile_start >= 0 and step == config.train.profile_start:
                     jax.profiler.start_trace(os.path.join(workdir, "profile"))
                 batch = global_batch(next(data_iter), batch_sharding)
+                if step == start and jax.process_count() > 1:
+                    # Compile first, then meet: the first collective (gloo on CPU) must not wait on a
+                    # peer that is still compiling.
+                    jit_step = jit_step.lower(state, frozen, batch).compile()
+                    barrier("train step compiled")
                 state, metrics = jit_step(state, frozen, batch)
                 step += 1
+                # Every step, one step late: reading the previous step's streak does not stall dispatch.
+                _check_nonfinite(pending_streak, step - 1, config.train.max_nonfinite)
+                pending_streak = metrics["nonfinite_streak"]
                 steps_since_log += 1
                 if config.train.profile_start >= 0 and step == config.train.profile_start + config.train.profile_steps:
                     jax.profiler.stop_trace()
@@ -178,11 +195,6 @@ def train(config, workdir: str, task) -> dict[str, Any]:
                     writer.write(step, scalars)
                     progress.update(step, f"loss {scalars['loss']:.4f}")
                     last = scalars
-                    if int(state.nonfinite_streak) >= config.train.max_nonfinite:
-                        raise NonFiniteAbort(
-                            f"{int(state.nonfinite_streak)} consecutive non-finite steps at step {step} "
-                            f"(train.max_nonfinite={config.train.max_nonfinite})"
-                        )
                 stop = preempt.is_set() or step == config.train.stop_after
                 if step % config.train.checkpoint_every == 0 or step == config.train.num_steps or stop:
                     checkpointer.save(
@@ -197,6 +209,7 @@ def train(config, workdir: str, task) -> dict[str, Any]:
                 if stop:
                     log.warning("%s: checkpointed step %d, exiting", preempt.signal_name or "train.stop_after", step)
                     break
+            _check_nonfinite(pending_streak, step, config.train.max_nonfinite)
         finally:
             checkpointer.close()
             writer.close()

@@ -49,6 +49,26 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
     return False
 
 
+def barrier(name: str, timeout_s: float = 1800.0) -> None:
+    """Block until every process reaches ``name``; a no-op in a single process.
+
+    Uses the coordination service (not a device collective), so one process may spend minutes writing
+    data or compiling while the others wait: gloo's first collective gives up after 30 s, which is
+    why the loop meets here after compiling and before the first step runs.
+    """
+    if jax.process_count() == 1:
+        return
+    from jax._src import distributed
+
+    client = distributed.global_state.client
+    if client is None:  # initialised by another runtime (e.g. a TPU slice): fall back to a device collective
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+        return
+    client.wait_at_barrier(name, int(timeout_s * 1000))
+
+
 def _in_cluster() -> bool:
     if (_env_int("SLURM_NTASKS") or 1) > 1:
         return True

@@ -92,6 +92,7 @@ def make_train_step(
         for group, schedule in schedules.items():
             metrics[f"lr_{group}"] = schedule(state.step)
         metrics["update_skipped"] = 1 - finite.astype(jnp.int32)
+        metrics["nonfinite_streak"] = streak
         return new_state, metrics
 
     return train_step

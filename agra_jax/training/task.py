@@ -38,7 +38,11 @@ def wam_config_from(config) -> WAMConfig:
     m = config.model
     base = variant(m.variant, m.preset)
     video = base.video.replace(
-        dtype=m.video_dtype, remat=m.video_remat, attention_impl=m.attention_impl, qk_norm_eps=m.qk_norm_eps
+        dtype=m.video_dtype,
+        remat=m.video_remat,
+        attention_impl=m.attention_impl,
+        qk_norm_eps=m.qk_norm_eps,
+        scan_unroll=m.video_scan_unroll,
     )
     action = base.action.replace(
         dtype=m.head_dtype,
