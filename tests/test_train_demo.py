@@ -62,10 +62,13 @@ def test_sharded_equals_unsharded(tmp_path, demo_checkpoint):
 
 
 def _cli(workdir, *extra, nproc=None, devices=2):
+    # 8 fake devices share 2 cores with the other tests: XLA:CPU's default 40 s collective timeout
+    # aborted a healthy but starved run (all devices reached the rendezvous, just late).
+    timeouts = "--xla_cpu_collective_timeout_seconds=1800 --xla_cpu_collective_call_terminate_timeout_seconds=1800"
     env = dict(
         os.environ,
         JAX_PLATFORMS="cpu",
-        XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+        XLA_FLAGS=f"--xla_force_host_platform_device_count={devices} {timeouts}",
         PYTHON=sys.executable,
     )
     args = [
@@ -83,7 +86,7 @@ def _cli(workdir, *extra, nproc=None, devices=2):
         *extra,
     ]
     if nproc:
-        env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+        env["XLA_FLAGS"] = ""  # launch/local.sh sets the device count and the timeouts
         cmd = ["bash", "launch/local.sh", str(nproc), "4", *args]
     else:
         cmd = [sys.executable, "-m", "agra_jax.train", *args]
@@ -142,7 +145,9 @@ def test_two_processes_equal_one_process(tmp_path):
     from agra_jax.training.checkpoints import restore_params
 
     one, two = str(tmp_path / "one"), str(tmp_path / "two")
-    steps = ("--config.train.num_steps=2", "--config.mesh.fsdp=4")
+    # The parity-test widths: with the toy preset's width-64 params sharded fsdp=4, XLA:CPU (jax 0.10.2)
+    # deadlocked in-process on 8 fake devices (ranks of one fsdp group entered two different collectives).
+    steps = ("--config.train.num_steps=2", "--config.mesh.fsdp=4", "--config.model.preset=tiny")
     proc = _cli(one, *steps, devices=8)
     assert proc.wait(timeout=900) == 0, _tail(proc)
     proc = _cli(two, *steps, nproc=2)
