@@ -124,6 +124,7 @@ def train(config, workdir: str, task) -> dict[str, Any]:
         frozen = jax.device_put(mesh_lib.unbox(frozen_boxed), frozen_sh)
         data_iter = task.data_iterator(local_batch, jax.process_index(), jax.process_count())
 
+        barrier("state initialised")  # orbax's first sync follows: meet here, whoever compiled the init slower
         checkpointer = Checkpointer(
             os.path.join(workdir, "checkpoints"),
             keep_last=config.train.keep_last,

@@ -41,12 +41,24 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
             )
         if num_processes > 1:
             jax.distributed.initialize(coordinator, num_processes=num_processes, process_id=process_id)
+            _orbax_uses_coordination_barriers()
             return True
         return False
     if _in_cluster():
         jax.distributed.initialize()
+        _orbax_uses_coordination_barriers()
         return True
     return False
+
+
+def _orbax_uses_coordination_barriers() -> None:
+    """Orbax syncs processes with a device collective by default (on CPU: gloo, 30 s context set-up);
+    its absl flag switches it to the coordination service's barrier, which waits for slow peers."""
+    from absl import flags
+    from orbax.checkpoint._src.multihost import multihost as _  # noqa: F401  (defines the flag)
+
+    if "experimental_orbax_use_distributed_barrier" in flags.FLAGS:
+        flags.FLAGS.experimental_orbax_use_distributed_barrier = True
 
 
 def barrier(name: str, timeout_s: float = 1800.0) -> None:
