@@ -152,19 +152,16 @@ class _MakeWindow(grain.transforms.RandomMap):
         return sample
 
 
-def shard_windows(windows: np.ndarray, *, seed: int, process_index: int, process_count: int) -> np.ndarray:
-    """This process's disjoint share of a seeded permutation of the windows."""
-    if not 0 <= process_index < process_count:
-        raise DataConfigError(f"process_index {process_index} not in [0, {process_count})")
-    perm = np.random.default_rng(seed).permutation(len(windows))
-    return windows[perm[process_index::process_count]]
+def permute_windows(windows: np.ndarray, *, seed: int) -> np.ndarray:
+    """The windows in a seeded permutation (the same on every process; :class:`BlockShard` splits later)."""
+    return windows[np.random.default_rng(seed).permutation(len(windows))]
 
 
 def source_datasets(mix: Mixture, *, seed: int) -> list[grain.MapDataset]:
     """Per source: all windows in a seeded permutation, reshuffled each epoch, repeated, decoded lazily."""
     out = []
     for i, src in enumerate(mix.sources):
-        windows = shard_windows(window_index(src, mix.positions[i]), seed=seed + i, process_index=0, process_count=1)
+        windows = permute_windows(window_index(src, mix.positions[i]), seed=seed + i)
         if len(windows) == 0:
             raise DataError(f"source {src.name}: no windows")
         ds = grain.MapDataset.source(windows).shuffle(seed=seed + 1000 + i).repeat(None)

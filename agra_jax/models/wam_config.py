@@ -331,15 +331,15 @@ def _tiny() -> WAMConfig:
 
 
 def _toy() -> WAMConfig:
-    """The CPU toy-world demo: ``tiny``'s depth at width 64 on both sides (the head is cheap next to
+    """The CPU toy-world demo: ``tiny``'s structure at width 64 on both sides (the head is cheap next to
     the VAE; at the parity-test widths of ``tiny`` it learns too slowly for a 10-minute run)."""
-    video = video_dit_config("tiny", num_layers=8, num_heads=4, head_dim=16)
-    return WAMConfig(
+    tiny = _tiny()
+    video = tiny.video.replace(num_heads=4, head_dim=16)
+    wide = dict(num_heads=4, head_dim=16)
+    return tiny.replace(
         video=video,
-        action=ActionDiTConfig(
-            num_blocks=4,
-            num_heads=4,
-            head_dim=16,
+        action=tiny.action.replace(
+            **wide,
             cross_attention_dim=video.hidden_size,
             timestep_channels=32,
             output_dim=64,
@@ -349,12 +349,8 @@ def _toy() -> WAMConfig:
             max_action_dim=8,
             action_horizon=16,
             num_embodiments=2,
-            num_future_tokens=2,
-            max_seq_len=16,
         ),
-        bridge=BridgeConfig(width=video.hidden_size, num_layers=2, num_heads=4, head_dim=16, single_layer=2),
-        agra_layers=(2,),
-        target_dim=20,
+        bridge=tiny.bridge.replace(**wide, width=video.hidden_size),
         projector_dim=64,
     )
 
