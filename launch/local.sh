@@ -13,8 +13,9 @@ PYTHON="${PYTHON:-python}"
 CPU_COLLECTIVE_TIMEOUTS="--xla_cpu_collective_timeout_seconds=1800 --xla_cpu_collective_call_terminate_timeout_seconds=1800"
 pids=()
 for ((i = 0; i < NPROC; i++)); do
-  # Long collective timeouts: on a loaded machine a peer (process or fake device) may lag by minutes.
-  JAX_PLATFORMS=cpu XLA_FLAGS="--xla_force_host_platform_device_count=${NDEV} ${CPU_COLLECTIVE_TIMEOUTS} ${XLA_FLAGS:-}" \
+  # Long collective and heartbeat timeouts: on a loaded machine a peer (process or fake device) may lag
+  # by minutes.
+  AGRA_HEARTBEAT_TIMEOUT_S="${AGRA_HEARTBEAT_TIMEOUT_S:-900}" JAX_PLATFORMS=cpu XLA_FLAGS="--xla_force_host_platform_device_count=${NDEV} ${CPU_COLLECTIVE_TIMEOUTS} ${XLA_FLAGS:-}" \
     "$PYTHON" -m agra_jax.train --coordinator="127.0.0.1:${PORT}" --num_processes="$NPROC" --process_id="$i" "$@" \
     > >(sed "s/^/[p$i] /") 2>&1 &
   pids+=("$!")

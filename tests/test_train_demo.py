@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -97,9 +98,22 @@ def _cli(workdir, *extra, nproc=None, devices=2):
     return proc
 
 
-def _tail(proc) -> str:
+_FAULTHANDLER_FRAME = re.compile(r'^  File ".*", line \d+ in ')
+
+
+def _tail(proc, lines: int = 30) -> str:
+    """The last ``lines`` lines of each process's output ([pN]-prefixed by launch/local.sh), without
+    faulthandler's frame dumps, so one process's crash dump cannot hide the other's traceback."""
     with open(proc.log_path) as fh:
-        return fh.read()[-3000:]
+        text = fh.read().splitlines()
+    by_process: dict[str, list[str]] = {}
+    for line in text:
+        prefix = line[: line.index("]") + 1] if line.startswith("[p") and "]" in line else ""
+        body = line[len(prefix) :]
+        if _FAULTHANDLER_FRAME.match(body) or body.startswith(("Extension modules:", "Thread 0x")) or not body.strip():
+            continue
+        by_process.setdefault(prefix, []).append(line)
+    return "\n".join(line for group in by_process.values() for line in group[-lines:])
 
 
 def _wait_for(path, proc, timeout=600):
@@ -113,7 +127,10 @@ def _wait_for(path, proc, timeout=600):
         time.sleep(0.2)
 
 
+# The two multi-process CLI tests run one after the other on one xdist worker (``--dist loadgroup``): on
+# 2 cores, overlapping them starved the 2-process run.
 @pytest.mark.slow
+@pytest.mark.xdist_group("cli_training")
 def test_sigterm_and_kill9_resume_bit_exact(tmp_path):
     steps = "--config.train.num_steps=8"
     work, ref = str(tmp_path / "run"), str(tmp_path / "ref")
@@ -138,6 +155,7 @@ def test_sigterm_and_kill9_resume_bit_exact(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("cli_training")
 def test_two_processes_equal_one_process(tmp_path):
     """2 processes x 4 fake devices (gloo) == 1 process x 8 devices. The processes meet at a
     coordination-service barrier after compiling (``multihost.barrier``), so a peer that compiles

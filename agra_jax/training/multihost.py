@@ -1,7 +1,10 @@
 """Multi-process start-up: ``jax.distributed.initialize`` explicit (flags/env) or auto-detected.
 
 Explicit: ``--coordinator=HOST:PORT --num_processes=N --process_id=I`` or the environment variables
-``AGRA_COORDINATOR``, ``AGRA_NUM_PROCESSES``, ``AGRA_PROCESS_ID``. Otherwise JAX's cluster
+``AGRA_COORDINATOR``, ``AGRA_NUM_PROCESSES``, ``AGRA_PROCESS_ID``. ``AGRA_HEARTBEAT_TIMEOUT_S`` (default
+JAX's 100 s) is how long the coordination service waits for a silent process before it declares it dead
+and aborts every process: ``launch/local.sh`` raises it, since processes sharing a few loaded cores can
+go quiet for longer. Otherwise JAX's cluster
 auto-detection covers SLURM (``SLURM_NTASKS`` > 1), Open MPI, Kubernetes/JobSet and Cloud TPU
 multi-host slices. A single process with none of these runs without initialising.
 On CPU the cross-process collectives use gloo.
@@ -40,15 +43,26 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
                 "--coordinator needs --num_processes and --process_id (or AGRA_NUM_PROCESSES/AGRA_PROCESS_ID)"
             )
         if num_processes > 1:
-            jax.distributed.initialize(coordinator, num_processes=num_processes, process_id=process_id)
+            jax.distributed.initialize(
+                coordinator, num_processes=num_processes, process_id=process_id, **_heartbeat_kwargs()
+            )
             _orbax_uses_coordination_barriers()
             return True
         return False
     if _in_cluster():
-        jax.distributed.initialize()
+        jax.distributed.initialize(**_heartbeat_kwargs())
         _orbax_uses_coordination_barriers()
         return True
     return False
+
+
+def _heartbeat_kwargs() -> dict[str, int]:
+    value = _env_int("AGRA_HEARTBEAT_TIMEOUT_S")
+    if value is None:
+        return {}
+    if value <= 0:
+        raise ValueError(f"AGRA_HEARTBEAT_TIMEOUT_S must be a positive number of seconds, got {value}")
+    return {"heartbeat_timeout_seconds": value}
 
 
 def _orbax_uses_coordination_barriers() -> None:

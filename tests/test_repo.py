@@ -1,0 +1,38 @@
+"""The README's two commands and CI agree: CI runs exactly the README's test command, fails on pytest's
+exit code 5, and the README's demo command names a config that exists."""
+
+from __future__ import annotations
+
+import os
+import re
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _read(*parts: str) -> str:
+    with open(os.path.join(REPO, *parts)) as fh:
+        return fh.read()
+
+
+def _readme_block_after(heading_text: str) -> str:
+    readme = _read("README.md")
+    start = readme.index(heading_text)
+    return re.search(r"```bash\n(.*?)```", readme[start:], re.S).group(1)
+
+
+def test_ci_runs_the_readme_test_command():
+    test_cmd = _readme_block_after("Test command").strip()
+    assert test_cmd.startswith("python -m pytest"), test_cmd
+    ci = _read(".ci", "run")
+    assert re.search(rf"^{re.escape(test_cmd)}$", ci, re.M), f".ci/run does not run {test_cmd!r}"
+    assert re.search(r'"\$status" -eq 5', ci) and "exit 1" in ci, ".ci/run must fail on pytest exit code 5"
+    assert 'pip install -q -e ".[test]"' in ci
+
+
+def test_readme_starts_with_install_and_demo():
+    setup = _readme_block_after("Set up")
+    lines = [line.split("#")[0].strip() for line in setup.strip().splitlines()]
+    assert lines[0] == 'pip install -e ".[test]"'
+    demo = re.match(r"python -m agra_jax\.train --config=(\S+) --workdir=\S+$", lines[1])
+    assert demo, lines[1]
+    assert os.path.isfile(os.path.join(REPO, demo.group(1)))
