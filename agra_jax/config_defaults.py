@@ -36,6 +36,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.model.lambda_action = 1.0
     c.model.lambda_agra = 0.01
     c.model.text_dropout = 0.0
+    c.model.action_noise_repeats = 1  # (tau, eps) draws per sample in the action loss (1 = paper)
     c.model.video_dtype = "bfloat16"
     c.model.video_remat = "save_attn"
     c.model.video_scan_unroll = 1  # layers per scan iteration (num_layers unrolls fully: small models on CPU)

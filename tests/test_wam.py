@@ -147,6 +147,8 @@ def test_config_errors_name_the_field():
         variant("agra_l9")
     with pytest.raises(ConfigError, match="no field"):
         tiny.replace(lambda_act=2.0)
+    with pytest.raises(ConfigError, match="action_noise_repeats"):
+        tiny.replace(action_noise_repeats=0)
     assert type(tiny).from_dict(tiny.to_dict()) == tiny
 
 
@@ -219,3 +221,29 @@ def test_full_size_loss_and_sampler_trace(preset):
         batch["embodiment_id"],
     )
     assert actions.shape == (1, k, cfg.action.max_action_dim)
+
+
+def test_action_noise_repeats_average_independent_draws():
+    """``action_noise_repeats = R``: the action loss is the mean of R single-draw losses, draw r of sample
+    i at row ``r * B + i``; the video and AGRA terms are those of one draw."""
+    r = 3
+    cfg = variant("agra_l8", "tiny").replace(action_noise_repeats=r)
+    one = cfg.replace(action_noise_repeats=1)
+    params, batch = random_params(cfg), make_batch(cfg)
+    noise = draw_noise(cfg, jax.random.PRNGKey(1), batch)
+    assert noise["action_tau"].shape == (r * B,) and noise["action_eps"].shape[0] == r * B
+    loss = fast_jit(lambda p, n: compute_loss(cfg, p, batch, jax.random.PRNGKey(0), n)[1], params, noise)
+    single = fast_jit(
+        lambda p, n: compute_loss(one, p, batch, jax.random.PRNGKey(0), n)[1], params, noise_slice(noise, 0)
+    )
+    per_draw = [single(params, noise_slice(noise, j))["loss_action"] for j in range(r)]
+    got = loss(params, noise)
+    np.testing.assert_allclose(got["loss_action"], np.mean(per_draw), rtol=1e-5)
+    assert np.std(per_draw) > 1e-3  # the draws differ, so the mean is not trivially any one of them
+    first = single(params, noise_slice(noise, 0))
+    for key in ("loss_video", "loss_agra"):
+        np.testing.assert_allclose(got[key], first[key], rtol=1e-6)
+
+
+def noise_slice(noise, j):
+    return {k: (v[j * B : (j + 1) * B] if k in ("action_tau", "action_eps") else v) for k, v in noise.items()}

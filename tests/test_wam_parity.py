@@ -77,8 +77,9 @@ PARITY_CFG = variant("agra_l4_8_12", "tiny", aligned_pass="video").replace(
 )
 
 
-def test_loss_and_gradient_parity():
-    cfg = PARITY_CFG
+@pytest.mark.parametrize("repeats", [1, 2])
+def test_loss_and_gradient_parity(repeats):
+    cfg = PARITY_CFG.replace(action_noise_repeats=repeats)  # 2: two action-noise draws per sample
     model = _torch_model(cfg, seed=1)
     params = jax.tree_util.tree_map(jnp.asarray, torch_to_params(model.state_dict(), cfg))
     assert set(params) == {"video_dit", "bridge", "action_dit", "agra_projector"}

@@ -111,6 +111,7 @@ def _torch_noise(cfg: WAMConfig, batch: dict, gen) -> dict:
 
     x0 = batch["latents"]
     b, k = x0.shape[0], batch["actions"].shape[1]
+    na = b * cfg.action_noise_repeats  # action draws per step (see wam.draw_noise)
     u = torch.sigmoid(torch.randn(b, generator=gen))
     n = cfg.num_train_timesteps
     s = 1.0 - torch.clamp(torch.floor(n * u), 0, n - 1) / n
@@ -120,8 +121,8 @@ def _torch_noise(cfg: WAMConfig, batch: dict, gen) -> dict:
         "video_eps": torch.randn(x0.shape, generator=gen),
         "cond_eps": torch.randn(x0.shape, generator=gen),
         "text_keep": torch.bernoulli(torch.full((b,), 1.0 - cfg.text_dropout), generator=gen),
-        "action_tau": 1.0 - cfg.action_noise_s * (1.0 - beta.sample((b,))),
-        "action_eps": torch.randn((b, k, cfg.action.max_action_dim), generator=gen),
+        "action_tau": 1.0 - cfg.action_noise_s * (1.0 - beta.sample((na,))),
+        "action_eps": torch.randn((na, k, cfg.action.max_action_dim), generator=gen),
     }
 
 

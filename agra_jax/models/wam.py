@@ -116,6 +116,7 @@ def draw_noise(cfg: WAMConfig, rng: jax.Array, batch: dict[str, jax.Array]) -> d
     """All random draws of one training step (keys :data:`NOISE_KEYS`), from one explicit key."""
     x0 = batch["latents"]
     b = x0.shape[0]
+    n = b * cfg.action_noise_repeats  # action draws: repeat r of sample i at r * B + i
     k = batch["actions"].shape[1]
     keys = jax.random.split(rng, 6)
     return {
@@ -123,8 +124,8 @@ def draw_noise(cfg: WAMConfig, rng: jax.Array, batch: dict[str, jax.Array]) -> d
         "video_eps": jax.random.normal(keys[1], x0.shape, F32),
         "cond_eps": jax.random.normal(keys[2], x0.shape, F32),
         "text_keep": jax.random.bernoulli(keys[3], 1.0 - cfg.text_dropout, (b,)).astype(F32),
-        "action_tau": flow.sample_action_tau(keys[4], b, *cfg.action_beta, cfg.action_noise_s),
-        "action_eps": jax.random.normal(keys[5], (b, k, cfg.action.max_action_dim), F32),
+        "action_tau": flow.sample_action_tau(keys[4], n, *cfg.action_beta, cfg.action_noise_s),
+        "action_eps": jax.random.normal(keys[5], (n, k, cfg.action.max_action_dim), F32),
     }
 
 
@@ -204,12 +205,18 @@ def compute_loss(
     guidance = Bridge(cfg.bridge, a.num_blocks).apply(
         {"params": params["bridge"]}, _stack_tokens(hidden[cfg.head_pass], cfg.bridge_sources)
     )
-    state = pad_to(batch["state"] * batch["state_mask"], a.max_state_dim, "batch['state']")
-    actions = pad_to(batch["actions"].astype(F32), a.max_action_dim, "batch['actions']")
-    action_mask = pad_to(batch["action_mask"].astype(F32), a.max_action_dim, "batch['action_mask']")
+    # ``action_noise_repeats`` (tau, eps) draws per sample share one video pass, bridge and cross K/V.
+    repeat = _repeat_rows(cfg.action_noise_repeats)
+    state = repeat(pad_to(batch["state"] * batch["state_mask"], a.max_state_dim, "batch['state']"))
+    actions = repeat(pad_to(batch["actions"].astype(F32), a.max_action_dim, "batch['actions']"))
+    action_mask = repeat(pad_to(batch["action_mask"].astype(F32), a.max_action_dim, "batch['action_mask']"))
     tau = noise["action_tau"]
     noisy = flow.interpolate(actions, noise["action_eps"], tau)
-    pred = ActionDiT(a).apply({"params": params["action_dit"]}, guidance, state, noisy, tau, batch["embodiment_id"])
+    dit, head = ActionDiT(a), {"params": params["action_dit"]}
+    kv = jax.tree.map(
+        lambda x: jnp.moveaxis(repeat(jnp.moveaxis(x, 1, 0)), 0, 1), dit.apply(head, guidance, method="guidance_kv")
+    )
+    pred = dit.apply(head, kv, state, noisy, tau, repeat(batch["embodiment_id"]), method="velocity")
     metrics["loss_action"] = losses.masked_mse(pred, flow.velocity_target(actions, noise["action_eps"]), action_mask)
     total = total + cfg.lambda_action * metrics["loss_action"]
 
@@ -224,6 +231,11 @@ def compute_loss(
         total = total + cfg.lambda_agra * metrics["loss_agra"]
     metrics["loss"] = total
     return total, metrics
+
+
+def _repeat_rows(r: int):
+    """``x [B, ...] -> [r * B, ...]``, row ``r' * B + i`` = ``x[i]`` (identity for ``r = 1``)."""
+    return lambda x: x if r == 1 else jnp.tile(x, (r,) + (1,) * (x.ndim - 1))
 
 
 def draw_sample_noise(cfg: WAMConfig, rng: jax.Array, batch: int, future_latent_shape: tuple[int, ...]):

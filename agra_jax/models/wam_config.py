@@ -191,6 +191,9 @@ class WAMConfig:
     text_dropout: float = 0.0  # probability of zeroing the text embedding in the video pass
     action_beta: tuple[float, float] = (1.5, 1.0)
     action_noise_s: float = 0.999
+    # (tau, eps) draws per sample for the action loss, sharing one video pass (MAR's diffusion batch
+    # multiplier): lower-variance head gradients for the price of the (small) head. 1 = paper / GR00T.
+    action_noise_repeats: int = 1
     num_inference_steps: int = 4
 
     @property
@@ -260,6 +263,8 @@ class WAMConfig:
             _fail(cls, "text_dropout", f"must be in [0, 1), got {self.text_dropout}")
         if min(self.action_beta) <= 0:
             _fail(cls, "action_beta", f"Beta parameters must be positive, got {self.action_beta}")
+        if self.action_noise_repeats < 1:
+            _fail(cls, "action_noise_repeats", f"must be >= 1, got {self.action_noise_repeats}")
         if not 0.0 < self.action_noise_s <= 1.0:
             _fail(cls, "action_noise_s", f"must be in (0, 1], got {self.action_noise_s}")
         if self.video_shift <= 0:

@@ -116,13 +116,18 @@ class WorldActionModel(nn.Module):
             )
         a = cfg.action
         guidance = self.bridge(self._tokens(hidden[cfg.head_pass], cfg.bridge_sources))
-        state = _pad(batch["state"] * batch["state_mask"], a.max_state_dim)
-        actions = _pad(batch["actions"].float(), a.max_action_dim)
-        mask = _pad(batch["action_mask"].float(), a.max_action_dim)
+        r = cfg.action_noise_repeats  # row r' * B + i is repeat r' of sample i
+
+        def repeat(x, dim=0):
+            return x if r == 1 else torch.cat([x] * r, dim)
+
+        state = repeat(_pad(batch["state"] * batch["state_mask"], a.max_state_dim))
+        actions = repeat(_pad(batch["actions"].float(), a.max_action_dim))
+        mask = repeat(_pad(batch["action_mask"].float(), a.max_action_dim))
         tau = noise["action_tau"].float()
         eps_a = noise["action_eps"].float()
         noisy = (1 - _expand(tau, actions)) * actions + _expand(tau, actions) * eps_a
-        pred = self.action_dit(guidance, state, noisy, tau, batch["embodiment_id"])
+        pred = self.action_dit(repeat(guidance, 1), state, noisy, tau, repeat(batch["embodiment_id"]))
         metrics["loss_action"] = torch.sum((pred - (eps_a - actions)) ** 2 * mask) / mask.sum().clamp_min(1.0)
         total = total + cfg.lambda_action * metrics["loss_action"]
         if cfg.agra:

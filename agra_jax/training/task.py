@@ -62,6 +62,7 @@ def wam_config_from(config) -> WAMConfig:
         lambda_action=m.lambda_action,
         lambda_agra=m.lambda_agra,
         text_dropout=m.text_dropout,
+        action_noise_repeats=m.action_noise_repeats,
     )
     if base.agra and config.target.kind in ("dinov2", "siglip") and base.target_encoder != config.target.kind:
         raise ConfigError(
