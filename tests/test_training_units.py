@@ -213,3 +213,38 @@ def test_indivisible_dims_are_replicated_not_split():
     fitted = fit_to_shapes(tree, sh)
     assert fitted["a"].spec == PartitionSpec(None, None)  # 26 % 4 != 0 -> replicated
     assert fitted["b"].spec == PartitionSpec("fsdp", None)
+
+
+def test_first_save_of_replicated_small_arrays_compiles_nothing(tmp_path):
+    """Orbax's replica-parallel save compiled one slicing program per small replicated array (25 s on
+    the first save of the tiny model on 8 devices); small arrays are now written whole by one replica,
+    large ones still split. Both round-trip."""
+    from jax._src import monitoring
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    from agra_jax.training.checkpoints import REPLICA_PARALLEL_MIN_SLICE_BYTES, Checkpointer
+    from agra_jax.training.mesh import make_mesh
+
+    replicated = NamedSharding(make_mesh((8, 1, 1, 1)), PartitionSpec())
+    tree = {f"w{i}": jax.device_put(jnp.full((3 + i, 5), float(i)), replicated) for i in range(40)}
+    big = (REPLICA_PARALLEL_MIN_SLICE_BYTES * 8) // 4  # float32 elements: a 1 MiB slice per replica
+    tree["big"] = jax.device_put(jnp.arange(big, dtype=jnp.float32).reshape(-1, 256), replicated)
+    compiles = []
+
+    def listener(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    ckpt = Checkpointer(str(tmp_path / "checkpoints"), async_save=False)
+    monitoring.register_event_duration_secs_listener(listener)
+    try:
+        ckpt.save(1, tree, params={"w0": tree["w0"]}, config={}, stats={})
+        ckpt.wait()
+    finally:
+        monitoring.unregister_event_duration_listener(listener)
+    # only the big array's 8 replica slices compile (the 40 small ones added 40 more before)
+    assert len(compiles) <= 8, f"{len(compiles)} programs compiled during the first save"
+    abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=replicated), tree)
+    restored, _ = Checkpointer(str(tmp_path / "checkpoints")).restore(1, abstract)
+    for k in tree:
+        np.testing.assert_array_equal(restored[k], tree[k])

@@ -9,6 +9,11 @@
 Saves are asynchronous and atomic: orbax writes into a temporary directory and renames it on
 commit, so a save interrupted by ``kill -9`` is never listed and never restored.
 ``restore`` targets abstract arrays carrying shardings, so a checkpoint restores onto any mesh.
+
+Replicated arrays: orbax splits each one's write across its replicas ("replica-parallel"), which
+compiles slicing programs per array on the first save (~60 ms each on CPU: a 25 s stall for the tiny
+model's ~400 arrays on 8 devices). Only arrays whose per-replica slice is at least
+``REPLICA_PARALLEL_MIN_SLICE_BYTES`` are split; smaller ones are written whole by one replica.
 """
 
 from __future__ import annotations
@@ -22,6 +27,15 @@ from typing import Any
 
 import jax
 import orbax.checkpoint as ocp
+from orbax.checkpoint import type_handlers
+
+REPLICA_PARALLEL_MIN_SLICE_BYTES = 1 << 20
+
+
+def _register_array_handler() -> None:
+    """jax.Array saves split across replicas only for slices >= ``REPLICA_PARALLEL_MIN_SLICE_BYTES``."""
+    handler = type_handlers.ArrayHandler(min_slice_bytes_for_replica_parallel=REPLICA_PARALLEL_MIN_SLICE_BYTES)
+    type_handlers.register_type_handler(jax.Array, handler, override=True)
 
 
 def _json_safe(tree: Any) -> Any:
@@ -41,6 +55,7 @@ class Checkpointer:
         async_save: bool = True,
     ):
         self.directory = os.path.abspath(directory)
+        _register_array_handler()
         options = ocp.CheckpointManagerOptions(
             max_to_keep=keep_last,
             keep_period=keep_period,
