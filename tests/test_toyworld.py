@@ -47,6 +47,7 @@ EVAL_SEED = 7
 def test_expert_succeeds_closed_loop_and_random_does_not(split):
     expert = rollout(ExpertPolicy(noise=0.1, seed=1), split, 40, seed=EVAL_SEED, horizon=60, keep_frames=False)
     assert expert.success_rate >= 0.95, (split, expert.success_rate, expert.lengths)
+    assert expert.grasped[expert.success].all()  # success needs the instructed object carried there
     assert expert.lengths[expert.success].max() <= 60
     rand = rollout(RandomPolicy(seed=1), split, 40, seed=EVAL_SEED, horizon=60, keep_frames=False)
     assert rand.success_rate <= 0.1, (split, rand.success_rate)
@@ -216,6 +217,7 @@ def test_env_api_and_chunked_policies(tmp_path):
 
     res = rollout(still, "semantic", [0, 1], seed=0, horizon=20)
     assert not res.success.any() and res.lengths.tolist() == [20, 20] and len(calls) == 6
+    assert not res.grasped.any() and res.grasp_rate == 0.0
     assert res.frames[0].shape == (21, 64, 96, 3)
 
     good = rollout(ExpertPolicy(), "instance", 3, seed=0)

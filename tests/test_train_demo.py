@@ -127,10 +127,23 @@ def _wait_for(path, proc, timeout=600):
         time.sleep(0.2)
 
 
-# The two multi-process CLI tests run one after the other on one xdist worker (``--dist loadgroup``): on
-# 2 cores, overlapping them starved the 2-process run.
+@pytest.fixture
+def one_cli_test_at_a_time(tmp_path_factory):
+    """The two heaviest CLI tests (several training processes each) never overlap, whichever xdist
+    workers run them (CI once aborted the 2-process run while they shared 2 cores; the cause was not
+    visible in its log, hence also the per-process ``_tail``). (``--dist loadgroup`` cannot
+    do this: pytest-xdist 3.8 renames node ids through an attribute pytest 9.2 no longer reads.)"""
+    import fcntl
+
+    root = tmp_path_factory.getbasetemp()
+    root = root.parent if os.environ.get("PYTEST_XDIST_WORKER") else root  # shared by the workers
+    with open(root / "cli_training.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield
+
+
 @pytest.mark.slow
-@pytest.mark.xdist_group("cli_training")
+@pytest.mark.usefixtures("one_cli_test_at_a_time")
 def test_sigterm_and_kill9_resume_bit_exact(tmp_path):
     steps = "--config.train.num_steps=8"
     work, ref = str(tmp_path / "run"), str(tmp_path / "ref")
@@ -155,7 +168,7 @@ def test_sigterm_and_kill9_resume_bit_exact(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xdist_group("cli_training")
+@pytest.mark.usefixtures("one_cli_test_at_a_time")
 def test_two_processes_equal_one_process(tmp_path):
     """2 processes x 4 fake devices (gloo) == 1 process x 8 devices. The processes meet at a
     coordination-service barrier after compiling (``multihost.barrier``), so a peer that compiles

@@ -92,11 +92,15 @@ def evaluate(
         grid = save_rollout_grid(os.path.join(out_dir, f"rollouts_{split}.png"), result)
         report["splits"][split] = {
             "success": float(result.success_rate),
+            "grasp": float(result.grasp_rate),
             "grid": str(grid),
             "mean_length": float(np.mean(result.lengths)),
             "seconds": time.time() - t0,
         }
-        print(f"{split:10s} success {result.success_rate:.3f} over {episodes} episodes  ({grid})")
+        print(
+            f"{split:10s} success {result.success_rate:.3f} (grasped the instructed object {result.grasp_rate:.3f})"
+            f" over {episodes} episodes  ({grid})"
+        )
     with open(os.path.join(out_dir, "eval.json"), "w") as fh:
         json.dump(report, fh, indent=2)
     return report

@@ -82,6 +82,7 @@ class ToyWorldEnv:
 class RolloutResult:
     success: np.ndarray  # bool [E]
     lengths: np.ndarray  # int [E], actions executed
+    grasped: np.ndarray  # bool [E]: the instructed object was held at some step (partial progress)
     frames: list[np.ndarray]  # per episode uint8 [lengths[e] + 1, H, W, 3]
     instructions: list[str]
     scenes: list[Scene]
@@ -89,6 +90,10 @@ class RolloutResult:
     @property
     def success_rate(self) -> float:
         return float(np.mean(self.success)) if len(self.success) else 0.0
+
+    @property
+    def grasp_rate(self) -> float:
+        return float(np.mean(self.grasped)) if len(self.grasped) else 0.0
 
 
 def rollout(
@@ -108,7 +113,8 @@ def rollout(
     """
     env = ToyWorldEnv(split, seed, height, width, horizon)
     seeds = range(episodes) if isinstance(episodes, int) else list(episodes)
-    res = RolloutResult(np.zeros(len(seeds), bool), np.zeros(len(seeds), np.int64), [], [], [])
+    n = len(seeds)
+    res = RolloutResult(np.zeros(n, bool), np.zeros(n, np.int64), np.zeros(n, bool), [], [], [])
     for e, ep in enumerate(seeds):
         obs = env.reset(int(ep))
         if hasattr(policy_fn, "reset"):
@@ -118,6 +124,7 @@ def rollout(
             chunk = np.asarray(policy_fn(obs), np.float32)
             for a in chunk.reshape(-1, chunk.shape[-1]):
                 obs, _, done, info = env.step(a)
+                res.grasped[e] |= info["held"] == env.scene.target_object
                 if keep_frames:
                     frames.append(obs["image"])
                 if done:
