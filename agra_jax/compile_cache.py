@@ -11,6 +11,9 @@ import os
 
 import jax
 
+# XLA options for programs whose run time does not matter (one-shot random inits, CPU tests):
+# backend optimisation off. The micro VAE's random init compiles in 5.8 s instead of 32.7 s.
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 DEFAULT_DIR = os.path.join(os.path.expanduser("~"), ".cache", "agra_jax", "xla")
 _OFF = ("", "0", "off", "none", "false")
 

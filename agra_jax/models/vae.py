@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from agra_jax.compile_cache import FAST_COMPILE
 from agra_jax.models.vae_blocks import Decoder, Encoder, causal_conv3d
 from agra_jax.models.video_dit_config import ConfigError
 
@@ -242,9 +243,10 @@ def _init_video(cfg: VAEConfig) -> jax.Array:
 
 
 def init_vae(cfg: VAEConfig, rng: jax.Array) -> tuple[WanVAE, dict]:
-    """Random parameters (Flax default initialisers) from a minimal dummy clip."""
+    """Random parameters (Flax default initialisers) from a minimal dummy clip (a one-shot program:
+    compiled without backend optimisation)."""
     model = WanVAE(cfg.validate())
-    return model, jax.jit(model.init)(rng, _init_video(cfg))
+    return model, jax.jit(model.init, compiler_options=FAST_COMPILE)(rng, _init_video(cfg))
 
 
 def abstract_params(cfg: VAEConfig) -> dict:

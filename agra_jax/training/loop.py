@@ -19,6 +19,7 @@ import jax
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
+from agra_jax.compile_cache import FAST_COMPILE
 from agra_jax.training import mesh as mesh_lib
 from agra_jax.training.checkpoints import Checkpointer, PreemptionFlag
 from agra_jax.training.metrics import MetricWriter, Progress, peak_memory_gb, peak_tflops_per_device, throughput
@@ -35,7 +36,6 @@ class NonFiniteAbort(RuntimeError):
 
 # Cheaper XLA compilation (LLVM optimisation off) for tests and CPU smoke runs: compiles several times
 # faster, runs slower. ``train.fast_compile`` turns it on.
-FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
 def compiler_options(config) -> dict | None:
