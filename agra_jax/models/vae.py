@@ -245,8 +245,11 @@ def _init_video(cfg: VAEConfig) -> jax.Array:
 def init_vae(cfg: VAEConfig, rng: jax.Array) -> tuple[WanVAE, dict]:
     """Random parameters (Flax default initialisers) from a minimal dummy clip (a one-shot program:
     compiled without backend optimisation)."""
-    model = WanVAE(cfg.validate())
-    return model, jax.jit(model.init, compiler_options=FAST_COMPILE)(rng, _init_video(cfg))
+    model, video = WanVAE(cfg.validate()), _init_video(cfg)
+    init = jax.jit(model.init)
+    if isinstance(rng, jax.core.Tracer):  # inside jit / eval_shape: nested jits take no compiler options
+        return model, init(rng, video)
+    return model, init.lower(rng, video).compile(FAST_COMPILE)(rng, video)
 
 
 def abstract_params(cfg: VAEConfig) -> dict:

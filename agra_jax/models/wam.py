@@ -34,7 +34,6 @@ import jax
 import jax.numpy as jnp
 
 from agra_jax import flow, losses
-from agra_jax.compile_cache import FAST_COMPILE
 from agra_jax.models.action_dit import ActionDiT
 from agra_jax.models.bridge import Bridge
 from agra_jax.models.projector import AGRAProjector
@@ -90,7 +89,7 @@ def init_wam(cfg: WAMConfig, rng: jax.Array, grid: tuple[int, int, int] = (2, 2,
     """``(model, params)`` with plain (unboxed) arrays; params don't depend on the dummy grid."""
     model = WorldActionModel(cfg.validate())
     shapes = _dummy_inputs(cfg, grid, text_len)
-    variables = jax.jit(model.init, compiler_options=FAST_COMPILE)(rng, *shapes)  # one-shot program
+    variables = jax.jit(model.init)(rng, *shapes)
     return model, nn.meta.unbox(variables)["params"]
 
 

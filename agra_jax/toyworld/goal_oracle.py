@@ -1,0 +1,185 @@
+"""Goal-oracle baseline: the demo's action DiT trained on the expert data with the goal handed to it as
+state, no pixels. It bounds what the head, flow matching, chunking and the closed loop can do at a given
+budget, separating them from perception (reading the goal out of the video features).
+
+    python -m agra_jax.toyworld.goal_oracle --steps=600 --state=goal    # state + goal position + offset
+    python -m agra_jax.toyworld.goal_oracle --steps=600 --state=plain   # the state alone (lower bound)
+
+``goal`` state (float32 ``[8]``): the world state ``[4]``, the goal (instructed object while nothing is held,
+else the instructed box) and goal minus hand. Guidance: one zero token (the cross-attention reads nothing).
+Actions and states are standardised with the training set's mean/std; Euler sampling as in the policy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from agra_jax import flow
+from agra_jax.models.action_dit import ActionDiT
+from agra_jax.models.wam_config import wam_config
+from agra_jax.toyworld.env import RolloutResult, ToyWorldEnv, rollout
+from agra_jax.toyworld.expert import ExpertPolicy
+
+STATES = ("goal", "plain")
+
+
+def state_features(obs: dict, state: str) -> np.ndarray:
+    """The head's state vector for ``obs`` (see the module docstring)."""
+    s = np.asarray(obs["state"], np.float32)
+    if state == "plain":
+        return s
+    if state != "goal":
+        raise ValueError(f"--state must be one of {STATES}, got {state!r}")
+    p = obs["privileged"]
+    goal = np.asarray(p["container_pos"] if p["held"] >= 0 else p["target_pos"], np.float32)
+    return np.concatenate([s, goal, goal - s[:2]])
+
+
+def expert_windows(split: str, episodes: int, seed: int, horizon: int, state: str, noise: float = 0.1):
+    """``(states [N, Ds], action chunks [N, horizon, 3])`` from the expert's closed-loop episodes
+    (chunks past an episode's end repeat its last action, as the data pipeline pads)."""
+    env, states, chunks = ToyWorldEnv(split, seed), [], []
+    for ep in range(episodes):
+        obs, policy, done = env.reset(ep), ExpertPolicy(noise, seed=(seed, ep)), False
+        feats, acts = [], []
+        while not done:
+            a = policy(obs)
+            feats.append(state_features(obs, state))
+            acts.append(a)
+            obs, _, done, _ = env.step(a)
+        acts = np.stack(acts)
+        for t in range(len(acts)):
+            states.append(feats[t])
+            chunks.append(acts[np.minimum(np.arange(t, t + horizon), len(acts) - 1)])
+    return np.stack(states).astype(np.float32), np.stack(chunks).astype(np.float32)
+
+
+@dataclasses.dataclass
+class OracleHead:
+    """A trained head and the standardisation it was trained with."""
+
+    dit: ActionDiT
+    params: dict
+    state_stats: tuple[np.ndarray, np.ndarray]
+    action_stats: tuple[np.ndarray, np.ndarray]
+    num_inference_steps: int
+
+    def _guidance(self, b: int) -> jax.Array:
+        c = self.dit.cfg
+        return jnp.zeros((c.num_blocks, b, 1, c.cross_attention_dim), jnp.float32)
+
+    def policy(self, state: str, execute: int, seed: int = 0):
+        """A closed-loop policy ``obs -> first execute actions of a sampled chunk``."""
+        rng, c = np.random.default_rng(seed), self.dit.cfg
+
+        @jax.jit
+        def sample(params, s, noise):
+            kv = self.dit.apply({"params": params}, self._guidance(1), method="guidance_kv")
+            eid = jnp.zeros((1,), jnp.int32)
+
+            def velocity(x, tau):
+                return self.dit.apply({"params": params}, kv, s, x, tau, eid, method="velocity")
+
+            return flow.euler_sample(velocity, noise, self.num_inference_steps)
+
+        (smu, ssd), (amu, asd) = self.state_stats, self.action_stats
+
+        def act(obs: dict) -> np.ndarray:
+            s = (state_features(obs, state) - smu) / ssd
+            noise = rng.standard_normal((1, c.action_horizon, 3)).astype(np.float32)
+            chunk = np.asarray(sample(self.params, jnp.asarray(s[None]), jnp.asarray(noise)))[0]
+            return (chunk * asd + amu)[:execute]
+
+        return act
+
+
+def train_head(states: np.ndarray, chunks: np.ndarray, *, steps: int, batch: int, lr: float, seed: int = 0):
+    """The demo (``toy`` preset) action DiT trained with the flow-matching loss of ``compute_loss``."""
+    wam = wam_config("toy")
+    cfg = wam.action.replace(max_state_dim=states.shape[1], max_action_dim=3, action_horizon=chunks.shape[1])
+    dit = ActionDiT(cfg)
+    smu, ssd = states.mean(0), states.std(0) + 1e-6
+    flat = chunks.reshape(-1, 3)
+    amu, asd = flat.mean(0), flat.std(0) + 1e-6
+    s_all, a_all = (states - smu) / ssd, (chunks - amu) / asd
+    head = OracleHead(dit, {}, (smu, ssd), (amu, asd), wam.num_inference_steps)
+    eid = jnp.zeros((batch,), jnp.int32)
+    params = dit.init(
+        jax.random.PRNGKey(seed),
+        head._guidance(batch),
+        jnp.asarray(s_all[:batch]),
+        jnp.asarray(a_all[:batch]),
+        jnp.ones((batch,)),
+        eid,
+    )["params"]
+    tx = optax.adamw(lr, weight_decay=0.0)
+    opt = tx.init(params)
+
+    @jax.jit
+    def step(params, opt, s, a, key):
+        k_tau, k_eps = jax.random.split(key)
+        tau = flow.sample_action_tau(k_tau, batch, *wam.action_beta, wam.action_noise_s)
+        eps = jax.random.normal(k_eps, a.shape)
+
+        def loss(p):
+            pred = dit.apply({"params": p}, head._guidance(batch), s, flow.interpolate(a, eps, tau), tau, eid)
+            return jnp.mean((pred - flow.velocity_target(a, eps)) ** 2)
+
+        value, grads = jax.value_and_grad(loss)(params)
+        updates, opt = tx.update(grads, opt, params)
+        return optax.apply_updates(params, updates), opt, value
+
+    rng, losses = np.random.default_rng(seed), []
+    for k in range(steps):
+        i = rng.integers(0, len(s_all), batch)
+        params, opt, value = step(params, opt, jnp.asarray(s_all[i]), jnp.asarray(a_all[i]), jax.random.PRNGKey(k))
+        losses.append(float(value))
+    head.params = params
+    return head, losses
+
+
+def run(args: argparse.Namespace) -> tuple[RolloutResult, list[float]]:
+    states, chunks = expert_windows(args.split, args.episodes, args.data_seed, args.horizon, args.state)
+    head, losses = train_head(states, chunks, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed)
+    policy = head.policy(args.state, args.execute, seed=args.seed)
+    result = rollout(policy, args.split, args.eval_episodes, seed=args.eval_seed, keep_frames=False)
+    return result, losses
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--state", choices=STATES, default="goal")
+    p.add_argument("--split", default="id")
+    p.add_argument("--episodes", type=int, default=200, help="expert training episodes (the demo's 200)")
+    p.add_argument("--data_seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=600)
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--horizon", type=int, default=16)
+    p.add_argument("--execute", type=int, default=8)
+    p.add_argument("--eval_episodes", type=int, default=20)
+    p.add_argument("--eval_seed", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    return p
+
+
+def main() -> None:
+    args = parser().parse_args()
+    t0 = time.time()
+    result, losses = run(args)
+    print(
+        f"{args.state} state, {args.steps} steps: loss {np.mean(losses[:20]):.3f} -> {np.mean(losses[-20:]):.3f}; "
+        f"{args.split} success {result.success_rate:.3f}, grasped {result.grasp_rate:.3f} over "
+        f"{len(result.success)} episodes ({time.time() - t0:.0f} s)"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,39 @@
+"""The goal-oracle baseline (head trained on the goal as state, no pixels): features, windows, training."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import pytest
+
+from agra_jax.toyworld.env import ToyWorldEnv
+from agra_jax.toyworld.goal_oracle import expert_windows, parser, run, state_features
+
+
+def test_goal_features_switch_from_object_to_box():
+    env = ToyWorldEnv("id", 0)
+    obs = env.reset(0)
+    f = state_features(obs, "goal")
+    target = obs["privileged"]["target_pos"]
+    np.testing.assert_allclose(f[4:6], target, rtol=1e-6)
+    np.testing.assert_allclose(f[6:8], target - obs["state"][:2], rtol=1e-5)
+    obs["privileged"] = dict(obs["privileged"], held=obs["privileged"]["target_object"])
+    np.testing.assert_allclose(state_features(obs, "goal")[4:6], obs["privileged"]["container_pos"], rtol=1e-6)
+    assert state_features(obs, "plain").shape == (4,)
+    with pytest.raises(ValueError, match="--state"):
+        state_features(obs, "pixels")
+
+
+def test_windows_pad_with_the_last_action():
+    states, chunks = expert_windows("id", 2, 0, 16, "goal")
+    assert states.shape[1] == 8 and chunks.shape == (len(states), 16, 3)
+    np.testing.assert_array_equal(chunks[-1], np.repeat(chunks[-1][:1], 16, 0))  # last window: all padding
+
+
+def test_training_lowers_the_loss_and_rolls_out():
+    args = parser().parse_args(["--episodes=3", "--steps=60", "--eval_episodes=2", "--execute=16"])
+    assert isinstance(args, argparse.Namespace)
+    result, losses = run(args)
+    assert np.isfinite(losses).all() and np.mean(losses[-10:]) < np.mean(losses[:10])
+    assert len(result.success) == 2 and result.lengths.min() >= 1
