@@ -122,3 +122,19 @@ def base_config() -> ml_collections.ConfigDict:
     c.mesh.context = 1
     c.mesh.rules = [list(rule) for rule in DEFAULT_RULES]
     return c
+
+
+def saved_config(saved: dict) -> ml_collections.ConfigDict:
+    """A checkpoint's saved config laid over today's :func:`base_config`: fields added since the
+    checkpoint was written (e.g. ``model.video_scan_unroll``) take their defaults instead of failing."""
+    merged = base_config().to_dict()
+
+    def merge(into: dict, values: dict) -> None:
+        for key, value in values.items():
+            if isinstance(value, dict) and isinstance(into.get(key), dict):
+                merge(into[key], value)
+            else:
+                into[key] = value
+
+    merge(merged, saved)
+    return ml_collections.ConfigDict(merged)

@@ -229,6 +229,7 @@ class Policy:
 
 def load_policy(checkpoint: str) -> Policy:
     """Build the policy from a training checkpoint (step dir or workdir), in this one process."""
+    from agra_jax.config_defaults import saved_config
     from agra_jax.training.checkpoints import restore_params
     from agra_jax.training.frozen import vae_params
     from agra_jax.training.task import wam_config_from
@@ -238,7 +239,7 @@ def load_policy(checkpoint: str) -> Policy:
     params, config_json, assets = restore_params(step_dir)
     if assets.get("format") != ASSETS_FORMAT:
         raise ValueError(f"{step_dir}/stats is not a policy asset file (format {assets.get('format')!r})")
-    config = ml_collections.ConfigDict(config_json)
+    config = saved_config(config_json)  # fields newer than the checkpoint take their defaults
     cfg = wam_config_from(config)
     vae_cfg = vae_lib.vae_config(config.vae.preset, param_dtype=config.vae.dtype, dtype=config.vae.dtype)
     table = load_text_table(config.text, assets["instructions"])

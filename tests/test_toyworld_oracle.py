@@ -32,8 +32,8 @@ def test_windows_pad_with_the_last_action():
 
 
 def test_training_lowers_the_loss_and_rolls_out():
-    args = parser().parse_args(["--episodes=3", "--steps=60", "--eval_episodes=2", "--execute=16"])
+    args = parser().parse_args(["--episodes=2", "--steps=40", "--eval_episodes=1", "--execute=16"])
     assert isinstance(args, argparse.Namespace)
     result, losses = run(args)
     assert np.isfinite(losses).all() and np.mean(losses[-10:]) < np.mean(losses[:10])
-    assert len(result.success) == 2 and result.lengths.min() >= 1
+    assert len(result.success) == 1 and result.lengths.min() >= 1

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -248,3 +250,21 @@ def test_first_save_of_replicated_small_arrays_compiles_nothing(tmp_path):
     restored, _ = Checkpointer(str(tmp_path / "checkpoints")).restore(1, abstract)
     for k in tree:
         np.testing.assert_array_equal(restored[k], tree[k])
+
+
+def test_checkpoint_config_from_before_a_field_existed_still_loads():
+    """A checkpoint's config saved before ``model.video_scan_unroll`` / ``model.action_noise_repeats`` existed
+    (the policy and the exporter failed with AttributeError) loads with those fields at their defaults."""
+    from conftest import demo_config
+
+    from agra_jax.config_defaults import saved_config
+    from agra_jax.training.task import wam_config_from
+
+    old = json.loads(demo_config().to_json_best_effort())
+    del old["model"]["video_scan_unroll"], old["model"]["action_noise_repeats"]
+    old["model"]["lambda_agra"] = 0.25  # a saved value wins over the default
+    config = saved_config(old)
+    assert config.model.video_scan_unroll == 1 and config.model.action_noise_repeats == 1
+    assert config.model.lambda_agra == 0.25 and config.toyworld.enabled  # sections base_config lacks are kept
+    cfg = wam_config_from(config)
+    assert cfg.lambda_agra == 0.25 and cfg.video.scan_unroll == 1

@@ -21,7 +21,6 @@ import os
 from typing import Any
 
 import jax
-import ml_collections
 import numpy as np
 
 from agra_jax.convert import cosmos
@@ -43,6 +42,7 @@ def _check_items(step_dir: str) -> None:
 
 def load_checkpoint(checkpoint: str) -> dict[str, Any]:
     """Everything the policy needs from a checkpoint, validated: params (numpy), configs, assets, VAE, text."""
+    from agra_jax.config_defaults import saved_config
     from agra_jax.models import vae as vae_lib
     from agra_jax.models.wam import abstract_params
     from agra_jax.policy import ASSETS_FORMAT, resolve_checkpoint
@@ -61,7 +61,7 @@ def load_checkpoint(checkpoint: str) -> dict[str, Any]:
         raise ValueError(
             f"{step_dir}/stats holds no policy assets (format {assets.get('format')!r}, want {ASSETS_FORMAT})"
         )
-    config = ml_collections.ConfigDict(config_json)
+    config = saved_config(config_json)  # fields newer than the checkpoint take their defaults
     cfg = wam_config_from(config)
     params = jax.tree_util.tree_map(np.asarray, params)
     check_params(params, abstract_params(cfg), f"{step_dir}/params (vs. the saved config's model)")
