@@ -213,9 +213,7 @@ def compute_loss(
     tau = noise["action_tau"]
     noisy = flow.interpolate(actions, noise["action_eps"], tau)
     dit, head = ActionDiT(a), {"params": params["action_dit"]}
-    kv = jax.tree.map(
-        lambda x: jnp.moveaxis(repeat(jnp.moveaxis(x, 1, 0)), 0, 1), dit.apply(head, guidance, method="guidance_kv")
-    )
+    kv = jax.tree.map(lambda x: repeat(x, axis=1), dit.apply(head, guidance, method="guidance_kv"))  # [N, B, ...]
     pred = dit.apply(head, kv, state, noisy, tau, repeat(batch["embodiment_id"]), method="velocity")
     metrics["loss_action"] = losses.masked_mse(pred, flow.velocity_target(actions, noise["action_eps"]), action_mask)
     total = total + cfg.lambda_action * metrics["loss_action"]
@@ -234,8 +232,13 @@ def compute_loss(
 
 
 def _repeat_rows(r: int):
-    """``x [B, ...] -> [r * B, ...]``, row ``r' * B + i`` = ``x[i]`` (identity for ``r = 1``)."""
-    return lambda x: x if r == 1 else jnp.tile(x, (r,) + (1,) * (x.ndim - 1))
+    """``x [..., B, ...] -> [..., r * B, ...]`` along ``axis`` (default 0): row ``r' * B + i`` = row ``i``
+    (identity for ``r = 1``)."""
+
+    def repeat(x: jax.Array, axis: int = 0) -> jax.Array:
+        return x if r == 1 else jnp.concatenate([x] * r, axis=axis)
+
+    return repeat
 
 
 def draw_sample_noise(cfg: WAMConfig, rng: jax.Array, batch: int, future_latent_shape: tuple[int, ...]):
