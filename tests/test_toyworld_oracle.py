@@ -25,10 +25,11 @@ def test_goal_features_switch_from_object_to_box():
         state_features(obs, "pixels")
 
 
-def test_windows_pad_with_the_last_action():
-    states, chunks = expert_windows("id", 2, 0, 16, "goal")
-    assert states.shape[1] == 8 and chunks.shape == (len(states), 16, 3)
+def test_windows_pad_with_the_last_action_and_mask_it():
+    states, chunks, mask = expert_windows("id", 2, 0, 16, "goal")
+    assert states.shape[1] == 8 and chunks.shape == (len(states), 16, 3) and mask.shape == (len(states), 16)
     np.testing.assert_array_equal(chunks[-1], np.repeat(chunks[-1][:1], 16, 0))  # last window: all padding
+    assert mask[-1].tolist() == [True] + [False] * 15 and mask[0].all()
 
 
 def test_training_lowers_the_loss_and_rolls_out():

@@ -7,7 +7,9 @@ budget, separating them from perception (reading the goal out of the video featu
 
 ``goal`` state (float32 ``[8]``): the world state ``[4]``, the goal (instructed object while nothing is held,
 else the instructed box) and goal minus hand. Guidance: one zero token (the cross-attention reads nothing).
-Actions and states are standardised with the training set's mean/std; Euler sampling as in the policy.
+Actions and states are standardised with the training set's mean/std (real steps only); steps past an
+episode's end repeat its last action and are masked out of the loss, as in the data pipeline
+(``agra_jax.data.windows``); Euler sampling as in the policy.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from agra_jax import flow
+from agra_jax import flow, losses
 from agra_jax.models.action_dit import ActionDiT
 from agra_jax.models.wam_config import wam_config
 from agra_jax.toyworld.env import RolloutResult, ToyWorldEnv, rollout
@@ -43,9 +45,9 @@ def state_features(obs: dict, state: str) -> np.ndarray:
 
 
 def expert_windows(split: str, episodes: int, seed: int, horizon: int, state: str, noise: float = 0.1):
-    """``(states [N, Ds], action chunks [N, horizon, 3])`` from the expert's closed-loop episodes
-    (chunks past an episode's end repeat its last action, as the data pipeline pads)."""
-    env, states, chunks = ToyWorldEnv(split, seed), [], []
+    """``(states [N, Ds], action chunks [N, horizon, 3], step mask [N, horizon])`` from the expert's
+    closed-loop episodes; past an episode's end the last action repeats with mask 0."""
+    env, states, chunks, masks = ToyWorldEnv(split, seed), [], [], []
     for ep in range(episodes):
         obs, policy, done = env.reset(ep), ExpertPolicy(noise, seed=(seed, ep)), False
         feats, acts = [], []
@@ -56,9 +58,11 @@ def expert_windows(split: str, episodes: int, seed: int, horizon: int, state: st
             obs, _, done, _ = env.step(a)
         acts = np.stack(acts)
         for t in range(len(acts)):
+            steps = np.arange(t, t + horizon)
             states.append(feats[t])
-            chunks.append(acts[np.minimum(np.arange(t, t + horizon), len(acts) - 1)])
-    return np.stack(states).astype(np.float32), np.stack(chunks).astype(np.float32)
+            chunks.append(acts[np.minimum(steps, len(acts) - 1)])
+            masks.append(steps < len(acts))
+    return np.stack(states).astype(np.float32), np.stack(chunks).astype(np.float32), np.stack(masks)
 
 
 @dataclasses.dataclass
@@ -100,14 +104,17 @@ class OracleHead:
         return act
 
 
-def train_head(states: np.ndarray, chunks: np.ndarray, *, steps: int, batch: int, lr: float, seed: int = 0):
-    """The demo (``toy`` preset) action DiT trained with the flow-matching loss of ``compute_loss``."""
+def train_head(
+    states: np.ndarray, chunks: np.ndarray, mask: np.ndarray, *, steps: int, batch: int, lr: float, seed: int = 0
+):
+    """The demo (``toy`` preset) action DiT trained with the flow-matching loss of ``compute_loss``
+    (``losses.masked_mse`` over the real steps ``mask [N, K]``)."""
     wam = wam_config("toy")
     cfg = wam.action.replace(max_state_dim=states.shape[1], max_action_dim=3, action_horizon=chunks.shape[1])
     dit = ActionDiT(cfg)
     smu, ssd = states.mean(0), states.std(0) + 1e-6
-    flat = chunks.reshape(-1, 3)
-    amu, asd = flat.mean(0), flat.std(0) + 1e-6
+    real = chunks[mask]  # [n_real_steps, 3]
+    amu, asd = real.mean(0), real.std(0) + 1e-6
     s_all, a_all = (states - smu) / ssd, (chunks - amu) / asd
     head = OracleHead(dit, {}, (smu, ssd), (amu, asd), wam.num_inference_steps)
     eid = jnp.zeros((batch,), jnp.int32)
@@ -123,34 +130,35 @@ def train_head(states: np.ndarray, chunks: np.ndarray, *, steps: int, batch: int
     opt = tx.init(params)
 
     @jax.jit
-    def step(params, opt, s, a, key):
+    def step(params, opt, s, a, m, key):
         k_tau, k_eps = jax.random.split(key)
         tau = flow.sample_action_tau(k_tau, batch, *wam.action_beta, wam.action_noise_s)
         eps = jax.random.normal(k_eps, a.shape)
 
         def loss(p):
             pred = dit.apply({"params": p}, head._guidance(batch), s, flow.interpolate(a, eps, tau), tau, eid)
-            return jnp.mean((pred - flow.velocity_target(a, eps)) ** 2)
+            return losses.masked_mse(pred, flow.velocity_target(a, eps), m[..., None])
 
         value, grads = jax.value_and_grad(loss)(params)
         updates, opt = tx.update(grads, opt, params)
         return optax.apply_updates(params, updates), opt, value
 
-    rng, losses = np.random.default_rng(seed), []
+    rng, history = np.random.default_rng(seed), []
     for k in range(steps):
         i = rng.integers(0, len(s_all), batch)
-        params, opt, value = step(params, opt, jnp.asarray(s_all[i]), jnp.asarray(a_all[i]), jax.random.PRNGKey(k))
-        losses.append(float(value))
+        batch_arrays = (jnp.asarray(s_all[i]), jnp.asarray(a_all[i]), jnp.asarray(mask[i], jnp.float32))
+        params, opt, value = step(params, opt, *batch_arrays, jax.random.PRNGKey(k))
+        history.append(float(value))
     head.params = params
-    return head, losses
+    return head, history
 
 
 def run(args: argparse.Namespace) -> tuple[RolloutResult, list[float]]:
-    states, chunks = expert_windows(args.split, args.episodes, args.data_seed, args.horizon, args.state)
-    head, losses = train_head(states, chunks, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed)
+    windows = expert_windows(args.split, args.episodes, args.data_seed, args.horizon, args.state)
+    head, history = train_head(*windows, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed)
     policy = head.policy(args.state, args.execute, seed=args.seed)
     result = rollout(policy, args.split, args.eval_episodes, seed=args.eval_seed, keep_frames=False)
-    return result, losses
+    return result, history
 
 
 def parser() -> argparse.ArgumentParser:
@@ -173,9 +181,9 @@ def parser() -> argparse.ArgumentParser:
 def main() -> None:
     args = parser().parse_args()
     t0 = time.time()
-    result, losses = run(args)
+    result, history = run(args)
     print(
-        f"{args.state} state, {args.steps} steps: loss {np.mean(losses[:20]):.3f} -> {np.mean(losses[-20:]):.3f}; "
+        f"{args.state} state, {args.steps} steps: loss {np.mean(history[:20]):.3f} -> {np.mean(history[-20:]):.3f}; "
         f"{args.split} success {result.success_rate:.3f}, grasped {result.grasp_rate:.3f} over "
         f"{len(result.success)} episodes ({time.time() - t0:.0f} s)"
     )
