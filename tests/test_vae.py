@@ -84,6 +84,57 @@ def test_parity_with_diffusers(reference):
     _check(module, variables, video, latents, ref)
 
 
+def test_micro_parity_with_diffusers(reference, tmp_path):
+    """The demo's ``micro`` widths (4-16 channels) run the space-to-depth and folded-tap convolutions."""
+    _, _, video, latents, _ = reference
+    model = diffusers.AutoencoderKLWan(**{**TINY, "base_dim": 4}).eval()
+    randomize_(model, seed=3)
+    model.save_pretrained(tmp_path)
+    module, variables = load_torch("wan_vae", str(tmp_path), **FP32)
+    assert module.cfg == vae_config("micro", **FP32)
+    with torch.no_grad():
+        decoded = model.decode(torch.from_numpy(latents).permute(0, 4, 1, 2, 3)).sample
+    ref = dict(mean=_torch_encode(model, video), decoded=to_numpy(decoded.permute(0, 2, 3, 4, 1)))
+    _check(module, variables, video, latents, ref)
+
+
+@pytest.mark.parametrize(
+    "c_in,c_out,kernel,width",
+    [
+        (3, 4, (3, 3, 3), 12),
+        (4, 4, (3, 3, 3), 10),
+        (4, 3, (1, 3, 3), 10),
+        (8, 8, (3, 3, 3), 12),
+        (16, 16, (3, 3, 3), 8),
+        (4, 4, (3, 3, 3), 7),
+        (4, 8, (3, 1, 1), 6),
+    ],
+)
+def test_conv3d_formulations_match_a_3d_convolution(c_in, c_out, kernel, width):
+    """Every shape class of ``Conv3d`` (folded taps, space-to-depth, per-tap sum, odd width) equals lax's 3-D conv."""
+    from agra_jax.models.vae_blocks import causal_conv3d
+
+    conv = causal_conv3d(c_out, kernel, dtype=jnp.float32, param_dtype=jnp.float32)
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 5, 6, width, c_in))
+    variables = conv.init(jax.random.PRNGKey(1), x)
+    kt, kh, kw = kernel
+    pad = ((kt - 1, 0), (kh // 2, kh // 2), (kw // 2, kw // 2))
+    want = (
+        jax.lax.conv_general_dilated(
+            x,
+            variables["params"]["kernel"],
+            (1, 1, 1),
+            pad,
+            dimension_numbers=("NDHWC", "DHWIO", "NDHWC"),
+            precision="highest",
+        )
+        + variables["params"]["bias"]
+    )
+    got = conv.apply(variables, x)
+    assert got.shape == want.shape
+    assert rel_err(got, want) <= 1e-6
+
+
 def _original_state_dict(model) -> dict:
     """The diffusers state dict renamed to the original Wan2.1_VAE.pth keys, checked against diffusers'
     own ``convert_wan_vae_to_diffusers`` (which must map it back exactly)."""

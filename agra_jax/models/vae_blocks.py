@@ -22,6 +22,7 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from agra_jax.models.layers import attention
 
@@ -30,11 +31,19 @@ Dtype = Any
 
 
 class Conv3d(nn.Module):
-    """3-D convolution computed as a sum over the ``k_t`` temporal taps of 2-D convolutions.
+    """3-D convolution computed with 2-D convolutions over the ``k_t`` temporal taps.
 
     Same parameters as ``nn.Conv`` (``kernel [kT, kH, kW, I, O]``, ``bias [O]``) and the same result
-    up to float summation order; XLA's CPU backend runs 2-D convolutions several times faster than
-    3-D ones (measured 4x on the tiny VAE's shapes), and on accelerators the split costs nothing.
+    up to float summation order. XLA's CPU backend runs 2-D convolutions several times faster than
+    3-D ones (measured 4x on the tiny VAE's shapes) and is slowest on few channels, so the formulation
+    follows the widths (one code path per shape class, chosen at trace time; see ``bench vae``):
+
+    * ``I < 16``: the ``k_t`` taps are folded into the input channels (one conv over ``k_t * I``);
+      otherwise one 2-D conv per tap, summed.
+    * ``O < 8`` (3x3, unit stride): space-to-depth by 2 along W (``[H, W, I] -> [H, W/2, 2I]``, block
+      kernel ``[3, 3, 2I, 2O]``): 4x faster on the micro VAE's 4-channel full-resolution convs.
+
+    On accelerators both cost nothing; the real VAE (``base_dim`` 96) only folds its RGB ``conv_in``.
     ``padding``: ``((t0, t1), (h0, h1), (w0, w1))`` zeros, applied before the (strided) convolution.
     """
 
@@ -58,19 +67,44 @@ class Conv3d(nn.Module):
         x = jnp.pad(x, ((0, 0), (t0, t1), (0, 0), (0, 0), (0, 0)))
         b, t, h, w, c = x.shape
         t_out = (t - kt) // st + 1
+        taps = [jax.lax.slice_in_dim(x, k, k + st * (t_out - 1) + 1, stride=st, axis=1) for k in range(kt)]
+        kernel = kernel.astype(self.dtype)
+        if kt > 1 and c < 16:  # fold the taps into the channels: [kh, kw, kt * I, O]
+            taps, kernels = [jnp.concatenate(taps, axis=-1)], [jnp.moveaxis(kernel, 0, 2).reshape(kh, kw, kt * c, -1)]
+        else:
+            kernels = list(kernel)
         out = None
-        for k in range(kt):
-            frames = jax.lax.slice_in_dim(x, k, k + st * (t_out - 1) + 1, stride=st, axis=1)
-            y = jax.lax.conv_general_dilated(
-                frames.reshape(b * t_out, h, w, c),
-                kernel[k].astype(self.dtype),
-                (sh, sw),
-                hw_pad,
-                dimension_numbers=("NHWC", "HWIO", "NHWC"),
-            )
+        for frames, k in zip(taps, kernels, strict=True):
+            y = _conv2d(frames.reshape(b * t_out, h, w, frames.shape[-1]), k, (sh, sw), hw_pad)
             out = y if out is None else out + y
         out = out + bias.astype(self.dtype)
         return out.reshape(b, t_out, *out.shape[1:])
+
+
+# ``_W_BLOCKS[j, blk, pos, wo]``: tap ``j`` of a width-3 kernel reads input column ``pos`` of W-block
+# ``blk - 1`` (relative to the output's block) for output column ``wo`` of a block of 2.
+_W_BLOCKS = np.zeros((3, 3, 2, 2), np.float32)
+for _wo in range(2):
+    for _j in range(3):
+        _blk, _pos = divmod(_wo + _j - 1, 2)
+        _W_BLOCKS[_j, _blk + 1, _pos, _wo] = 1.0
+
+
+def _conv2d(x: jax.Array, kernel: jax.Array, strides: tuple[int, int], padding) -> jax.Array:
+    """NHWC 2-D convolution, ``kernel [kh, kw, I, O]``; space-to-depth along W when ``O < 8`` (see ``Conv3d``)."""
+    n, h, w, c = x.shape
+    kh, kw, _, o = kernel.shape
+    if o < 8 and kw == 3 and strides == (1, 1) and tuple(padding[1]) == (1, 1) and w % 2 == 0:
+        blocks = jnp.einsum("jbpw,hjco->hbpcwo", jnp.asarray(_W_BLOCKS, kernel.dtype), kernel)
+        y = jax.lax.conv_general_dilated(
+            x.reshape(n, h, w // 2, 2 * c),
+            blocks.reshape(kh, 3, 2 * c, 2 * o),
+            (1, 1),
+            (tuple(padding[0]), (1, 1)),
+            dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        )
+        return y.reshape(n, y.shape[1], w, o)
+    return jax.lax.conv_general_dilated(x, kernel, strides, padding, dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
 
 def causal_conv3d(
