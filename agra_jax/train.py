@@ -33,7 +33,7 @@ def main(argv: list[str]) -> None:
         raise app.UsageError("--workdir is required")
     from absl import logging as absl_logging
 
-    if flags.FLAGS["verbosity"].using_default_value:  # orbax/grain INFO lines would drown the progress bar
+    if not flags.FLAGS["verbosity"].present:  # orbax/grain INFO lines would drown the progress bar
         absl_logging.set_verbosity(absl_logging.WARNING)
         logging.getLogger().setLevel(logging.WARNING)  # libraries on the std logger (orbax) inherit the root's
         logging.getLogger("agra_jax").setLevel(logging.INFO)

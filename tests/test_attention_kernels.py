@@ -47,6 +47,26 @@ def test_xla_masked_matches_reference():
     assert rel_err(out, _reference(q, k, v)) > 1e-3  # the mask changed the result
 
 
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_xla_equals_the_library_forward_and_gradient(dtype):
+    """The heads-major XLA path is ``jax.nn.dot_product_attention(implementation="xla")``'s math: same
+    outputs and input gradients, masked and in bf16 (fp32 logits and softmax in both)."""
+    q, k, v = (jnp.asarray(x, dtype) for x in _qkv(4))
+    mask = jnp.asarray(np.random.default_rng(5).random((B, 1, NQ, NK)) > 0.4).at[..., 0].set(True)
+    cot = jnp.asarray(np.random.default_rng(6).standard_normal((B, NQ, H, DH)), dtype)
+
+    def grads(fn):
+        out, vjp = jax.vjp(fn, q, k, v)
+        return (out, *vjp(cot))
+
+    ours = grads(lambda q, k, v: attention(q, k, v, implementation="xla", mask=mask))
+    lib = grads(lambda q, k, v: jax.nn.dot_product_attention(q, k, v, mask=mask, implementation="xla"))
+    tol = 1e-6 if dtype == jnp.float32 else 1e-2
+    for a, b in zip(ours, lib, strict=True):
+        assert a.dtype == b.dtype == dtype
+        assert rel_err(np.asarray(a, np.float32), np.asarray(b, np.float32)) <= tol
+
+
 def test_auto_is_xla_on_cpu_and_bad_name_fails():
     if jax.default_backend() != "cpu":
         pytest.skip("checks the CPU dispatch")

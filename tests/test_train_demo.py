@@ -149,6 +149,8 @@ def test_sigterm_and_kill9_resume_bit_exact(tmp_path):
     work, ref = str(tmp_path / "run"), str(tmp_path / "ref")
     proc = _cli(ref, steps)
     assert proc.wait(timeout=900) == 0, _tail(proc)
+    with open(proc.log_path) as fh:  # orbax's absl INFO lines (~200 a demo run) stay out of the CLI's output
+        assert not [line for line in fh if re.match(r"I\d{4} .*checkpoint", line)], "orbax INFO lines printed"
     # SIGTERM after the first checkpoint: the process checkpoints where it is and exits cleanly
     proc = _cli(work, steps)
     _wait_for(os.path.join(work, "checkpoints", "2", "params"), proc)

@@ -109,8 +109,32 @@ def attention(
         implementation = "cudnn" if on_gpu and q.dtype in (jnp.bfloat16, jnp.float16) and mask is None else "xla"
     if implementation not in ("xla", "cudnn"):
         raise ValueError(f"attention implementation {implementation!r}: use 'xla', 'cudnn' or 'auto'")
-    out = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=implementation)
+    if implementation == "cudnn":
+        out = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation="cudnn")
+    else:
+        out = _xla_attention(q, k, v, mask)
     return checkpoint_name(out, "attn_out")
+
+
+def _xla_attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None) -> jax.Array:
+    """``jax.nn.dot_product_attention(implementation="xla")``'s math (logits and softmax in fp32, probs cast
+    to ``v``'s dtype, masked logits at ``-0.7 * finfo.max``) in a heads-major layout: one transpose to
+    ``[B, H, N, Dh]`` per operand, so the softmax and its gradient reduce over contiguous rows (1.4x
+    faster forward + backward than the library's ``BNTS`` layout on XLA:CPU at the toy model's shapes)."""
+    precision = {
+        jnp.bfloat16: jax.lax.DotAlgorithmPreset.BF16_BF16_F32,
+        jnp.float16: jax.lax.DotAlgorithmPreset.F16_F16_F32,
+    }
+    qh, kh, vh = (jnp.swapaxes(x, 1, 2) for x in (q, k, v))
+    logits_dtype = jnp.promote_types(q.dtype, jnp.float32)
+    logits = jnp.einsum(
+        "bhtd,bhsd->bhts", qh, kh, precision=precision.get(q.dtype.type), preferred_element_type=logits_dtype
+    )
+    logits = logits * jnp.asarray(1.0 / math.sqrt(q.shape[-1]), logits.dtype)
+    if mask is not None:
+        logits = jnp.where(mask, logits, jnp.asarray(-0.7 * jnp.finfo(logits.dtype).max, logits.dtype))
+    probs = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
+    return jnp.swapaxes(jnp.einsum("bhts,bhsd->bhtd", probs, vh), 1, 2)
 
 
 def nearest_resize_indices(in_size: int, out_size: int) -> np.ndarray:

@@ -5,7 +5,8 @@ env.step(action)``. Observations are dicts:
 
 - ``image`` uint8 ``[H, W, 3]``; ``state`` float32 ``[4]`` (hand_x, hand_y, grip, held); ``instruction`` str;
 - ``mask`` bool ``[H, W]`` hand-object interaction mask; ``class_map`` / ``instance_map`` uint8 ``[H, W]``;
-- ``privileged`` dict (target/box positions, held index) for the scripted expert only.
+- ``privileged`` dict (target/box positions, every object and box position, held index) for the scripted
+  expert and the oracle baselines only.
 
 ``reward`` is 1.0 on the step that reaches success; ``done`` is success or ``t >= horizon``.
 """
@@ -64,6 +65,9 @@ class ToyWorldEnv:
                 "target_object": sc.target_object,
                 "target_pos": s.obj_pos[sc.target_object].copy(),
                 "container_pos": np.asarray(sc.containers[sc.target_container].pos),
+                "target_container": sc.target_container,
+                "object_positions": s.obj_pos.copy(),
+                "container_positions": np.asarray([c.pos for c in sc.containers], np.float64),
                 "held": s.held,
             },
         }

@@ -4,9 +4,14 @@ budget, separating them from perception (reading the goal out of the video featu
 
     python -m agra_jax.toyworld.goal_oracle --steps=600 --state=goal    # state + goal position + offset
     python -m agra_jax.toyworld.goal_oracle --steps=600 --state=plain   # the state alone (lower bound)
+    python -m agra_jax.toyworld.goal_oracle --steps=600 --state=entities  # the scene as guidance tokens
 
 ``goal`` state (float32 ``[8]``): the world state ``[4]``, the goal (instructed object while nothing is held,
 else the instructed box) and goal minus hand. Guidance: one zero token (the cross-attention reads nothing).
+``entities``: the plain state, and the scene through the cross-attention as perfect perception would
+hand it over: one guidance token per entity (hand, instructed object, instructed box, other objects, other
+box; ``ENTITY_TOKENS`` rows, zero-padded), each a type one-hot and the centred world position, so the
+head must select the instructed entity and read its position as it must from video features.
 Actions and states are standardised with the training set's mean/std (real steps only); steps past an
 episode's end repeat its last action and are masked out of the loss, as in the data pipeline
 (``agra_jax.data.windows``); Euler sampling as in the policy.
@@ -29,40 +34,64 @@ from agra_jax.models.wam_config import wam_config
 from agra_jax.toyworld.env import RolloutResult, ToyWorldEnv, rollout
 from agra_jax.toyworld.expert import ExpertPolicy
 
-STATES = ("goal", "plain")
+STATES = ("goal", "plain", "entities")
+ENTITY_TOKENS = 7  # hand + instructed object + instructed box + up to 3 other objects + 1 other box
+ENTITY_TYPES = ("hand", "target_object", "target_box", "object", "box")
 
 
 def state_features(obs: dict, state: str) -> np.ndarray:
     """The head's state vector for ``obs`` (see the module docstring)."""
     s = np.asarray(obs["state"], np.float32)
-    if state == "plain":
-        return s
-    if state != "goal":
+    if state not in STATES:
         raise ValueError(f"--state must be one of {STATES}, got {state!r}")
+    if state in ("plain", "entities"):
+        return s
     p = obs["privileged"]
     goal = np.asarray(p["container_pos"] if p["held"] >= 0 else p["target_pos"], np.float32)
     return np.concatenate([s, goal, goal - s[:2]])
 
 
+def entity_tokens(obs: dict, state: str, width: int) -> np.ndarray:
+    """Guidance tokens ``[n, width]`` for ``obs``: one zero token unless ``state == "entities"`` (see the
+    module docstring); columns ``[type one-hot (5), x - 0.75, y - 0.6, 0...]``."""
+    tokens = np.zeros((ENTITY_TOKENS if state == "entities" else 1, width), np.float32)
+    if state != "entities":
+        return tokens
+    p = obs["privileged"]
+    target, box = int(p["target_object"]), int(p["target_container"])
+    entities = [("hand", obs["state"][:2]), ("target_object", p["object_positions"][target])]
+    entities.append(("target_box", p["container_positions"][box]))
+    entities += [("object", q) for i, q in enumerate(p["object_positions"]) if i != target]
+    entities += [("box", q) for i, q in enumerate(p["container_positions"]) if i != box]
+    for row, (kind, pos) in enumerate(entities):
+        tokens[row, ENTITY_TYPES.index(kind)] = 1.0
+        tokens[row, len(ENTITY_TYPES) : len(ENTITY_TYPES) + 2] = np.asarray(pos) - (0.75, 0.6)
+    return tokens
+
+
 def expert_windows(split: str, episodes: int, seed: int, horizon: int, state: str, noise: float = 0.1):
-    """``(states [N, Ds], action chunks [N, horizon, 3], step mask [N, horizon])`` from the expert's
-    closed-loop episodes; past an episode's end the last action repeats with mask 0."""
-    env, states, chunks, masks = ToyWorldEnv(split, seed), [], [], []
+    """``(states [N, Ds], guidance tokens [N, n, D], action chunks [N, horizon, 3], step mask [N, horizon])``
+    from the expert's closed-loop episodes; past an episode's end the last action repeats with mask 0."""
+    env, states, tokens, chunks, masks = ToyWorldEnv(split, seed), [], [], [], []
+    width = wam_config("toy").action.cross_attention_dim
     for ep in range(episodes):
         obs, policy, done = env.reset(ep), ExpertPolicy(noise, seed=(seed, ep)), False
-        feats, acts = [], []
+        feats, toks, acts = [], [], []
         while not done:
             a = policy(obs)
             feats.append(state_features(obs, state))
+            toks.append(entity_tokens(obs, state, width))
             acts.append(a)
             obs, _, done, _ = env.step(a)
         acts = np.stack(acts)
         for t in range(len(acts)):
             steps = np.arange(t, t + horizon)
             states.append(feats[t])
+            tokens.append(toks[t])
             chunks.append(acts[np.minimum(steps, len(acts) - 1)])
             masks.append(steps < len(acts))
-    return np.stack(states).astype(np.float32), np.stack(chunks).astype(np.float32), np.stack(masks)
+    states, tokens, chunks = (np.stack(x).astype(np.float32) for x in (states, tokens, chunks))
+    return states, tokens, chunks, np.stack(masks)
 
 
 @dataclasses.dataclass
@@ -75,17 +104,17 @@ class OracleHead:
     action_stats: tuple[np.ndarray, np.ndarray]
     num_inference_steps: int
 
-    def _guidance(self, b: int) -> jax.Array:
-        c = self.dit.cfg
-        return jnp.zeros((c.num_blocks, b, 1, c.cross_attention_dim), jnp.float32)
+    def _guidance(self, tokens: jax.Array) -> jax.Array:
+        """``tokens [B, n, D]`` -> the head's guidance ``[num_blocks, B, n, D]`` (the same for every block)."""
+        return jnp.broadcast_to(tokens, (self.dit.cfg.num_blocks, *tokens.shape))
 
     def policy(self, state: str, execute: int, seed: int = 0):
         """A closed-loop policy ``obs -> first execute actions of a sampled chunk``."""
         rng, c = np.random.default_rng(seed), self.dit.cfg
 
         @jax.jit
-        def sample(params, s, noise):
-            kv = self.dit.apply({"params": params}, self._guidance(1), method="guidance_kv")
+        def sample(params, s, tokens, noise):
+            kv = self.dit.apply({"params": params}, self._guidance(tokens), method="guidance_kv")
             eid = jnp.zeros((1,), jnp.int32)
 
             def velocity(x, tau):
@@ -97,18 +126,27 @@ class OracleHead:
 
         def act(obs: dict) -> np.ndarray:
             s = (state_features(obs, state) - smu) / ssd
+            tokens = entity_tokens(obs, state, c.cross_attention_dim)[None]
             noise = rng.standard_normal((1, c.action_horizon, 3)).astype(np.float32)
-            chunk = np.asarray(sample(self.params, jnp.asarray(s[None]), jnp.asarray(noise)))[0]
+            chunk = np.asarray(sample(self.params, jnp.asarray(s[None]), jnp.asarray(tokens), jnp.asarray(noise)))[0]
             return (chunk * asd + amu)[:execute]
 
         return act
 
 
 def train_head(
-    states: np.ndarray, chunks: np.ndarray, mask: np.ndarray, *, steps: int, batch: int, lr: float, seed: int = 0
+    states: np.ndarray,
+    tokens: np.ndarray,
+    chunks: np.ndarray,
+    mask: np.ndarray,
+    *,
+    steps: int,
+    batch: int,
+    lr: float,
+    seed: int = 0,
 ):
     """The demo (``toy`` preset) action DiT trained with the flow-matching loss of ``compute_loss``
-    (``losses.masked_mse`` over the real steps ``mask [N, K]``)."""
+    (``losses.masked_mse`` over the real steps ``mask [N, K]``) on guidance ``tokens [N, n, D]``."""
     wam = wam_config("toy")
     cfg = wam.action.replace(max_state_dim=states.shape[1], max_action_dim=3, action_horizon=chunks.shape[1])
     dit = ActionDiT(cfg)
@@ -120,7 +158,7 @@ def train_head(
     eid = jnp.zeros((batch,), jnp.int32)
     params = dit.init(
         jax.random.PRNGKey(seed),
-        head._guidance(batch),
+        head._guidance(jnp.asarray(tokens[:batch])),
         jnp.asarray(s_all[:batch]),
         jnp.asarray(a_all[:batch]),
         jnp.ones((batch,)),
@@ -130,13 +168,13 @@ def train_head(
     opt = tx.init(params)
 
     @jax.jit
-    def step(params, opt, s, a, m, key):
+    def step(params, opt, s, g, a, m, key):
         k_tau, k_eps = jax.random.split(key)
         tau = flow.sample_action_tau(k_tau, batch, *wam.action_beta, wam.action_noise_s)
         eps = jax.random.normal(k_eps, a.shape)
 
         def loss(p):
-            pred = dit.apply({"params": p}, head._guidance(batch), s, flow.interpolate(a, eps, tau), tau, eid)
+            pred = dit.apply({"params": p}, head._guidance(g), s, flow.interpolate(a, eps, tau), tau, eid)
             return losses.masked_mse(pred, flow.velocity_target(a, eps), m[..., None])
 
         value, grads = jax.value_and_grad(loss)(params)
@@ -146,7 +184,8 @@ def train_head(
     rng, history = np.random.default_rng(seed), []
     for k in range(steps):
         i = rng.integers(0, len(s_all), batch)
-        batch_arrays = (jnp.asarray(s_all[i]), jnp.asarray(a_all[i]), jnp.asarray(mask[i], jnp.float32))
+        batch_arrays = (s_all[i], tokens[i], a_all[i], mask[i].astype(np.float32))
+        batch_arrays = tuple(jnp.asarray(x) for x in batch_arrays)
         params, opt, value = step(params, opt, *batch_arrays, jax.random.PRNGKey(k))
         history.append(float(value))
     head.params = params
