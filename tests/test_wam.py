@@ -247,3 +247,26 @@ def test_action_noise_repeats_average_independent_draws():
 
 def noise_slice(noise, j):
     return {k: (v[j * B : (j + 1) * B] if k in ("action_tau", "action_eps") else v) for k, v in noise.items()}
+
+
+def test_data_parallel_loss_keeps_each_sample_on_its_device():
+    """Both video passes run as one interleaved batch: on a batch sharded over 2 devices the loss and its
+    gradient need no all-to-all or permute (concatenating the passes along the batch axis needed 11 + 10
+    per step, and XLA:CPU's in-process collectives deadlocked on one)."""
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    cfg = variant("agra_l8", "tiny")
+    assert set(cfg.pass_taps()) == {"video", "action_cond"}
+    mesh = jax.make_mesh((2,), ("data",), axis_types=(jax.sharding.AxisType.Auto,), devices=jax.devices()[:2])
+    params, batch = random_params(cfg), make_batch(cfg)
+    noise = draw_noise(cfg, jax.random.PRNGKey(0), batch)
+    rows, replicated = NamedSharding(mesh, PartitionSpec("data")), NamedSharding(mesh, PartitionSpec())
+
+    def grad(p, b, n):
+        return jax.grad(lambda q: compute_loss(cfg, q, b, jax.random.PRNGKey(1), n)[0])(p)
+
+    shardings = (jax.tree.map(lambda _: replicated, params), jax.tree.map(lambda _: rows, batch))
+    shardings += (jax.tree.map(lambda _: rows, noise),)
+    hlo = fast_jit(grad, params, batch, noise, in_shardings=shardings).as_text()
+    assert " all-reduce(" in hlo  # the gradient is summed over the devices: the program is partitioned
+    assert " all-to-all(" not in hlo and " collective-permute(" not in hlo

@@ -178,7 +178,9 @@ def compute_loss(
     total = jnp.zeros((), F32)
 
     # The passes share the video-DiT weights and no sample sees another, so they run as one call on
-    # the concatenated batch (one compiled graph, larger matmuls); each pass keeps its own inputs.
+    # the interleaved batch (row ``n * i + slot`` = sample ``i`` of pass ``slot``: one compiled graph, larger
+    # matmuls); each pass keeps its own inputs. Interleaving keeps a sample's passes on the device that
+    # holds the sample: concatenating along the sharded batch axis cost all-to-alls and permutes per step.
     inputs: dict[str, tuple[jax.Array, jax.Array, jax.Array]] = {}
     if "video" in taps:
         sigma = noise["video_sigma"]
@@ -189,16 +191,25 @@ def compute_loss(
         inputs["action_cond"] = (x_c, frame_sigma(cfg, jnp.ones((b,), F32), cond), text)
     names = list(inputs)
     all_taps = tuple(sorted(set().union(*(taps[n] for n in names))))
+    n = len(names)
+
+    def interleave(xs: list[jax.Array]) -> jax.Array:
+        return jnp.stack(xs, axis=1).reshape((n * b, *xs[0].shape[1:]))
+
+    def pass_rows(x: jax.Array, slot: int) -> jax.Array:
+        return x.reshape((b, n, *x.shape[1:]))[:, slot]
+
     velocity, tapped = video.apply(
         {"params": vparams},
-        *(jnp.concatenate([inputs[n][i] for n in names], axis=0) for i in range(3)),
-        condition_mask=jnp.concatenate([cond] * len(names), axis=0),
+        *(interleave([inputs[name][i] for name in names]) for i in range(3)),
+        condition_mask=jnp.repeat(cond, n, axis=0),
         taps=all_taps,
     )
     for slot, name in enumerate(names):
-        hidden[name] = {layer: tapped[layer][slot * b : (slot + 1) * b] for layer in taps[name]}
+        hidden[name] = {layer: pass_rows(tapped[layer], slot) for layer in taps[name]}
     if "video" in taps:
-        metrics["loss_video"] = losses.video_flow_loss(velocity[:b], x0, noise["video_eps"], cond)
+        velocity = pass_rows(velocity, names.index("video"))
+        metrics["loss_video"] = losses.video_flow_loss(velocity, x0, noise["video_eps"], cond)
         total = total + cfg.lambda_video * metrics["loss_video"]
 
     a = cfg.action
