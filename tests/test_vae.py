@@ -108,6 +108,8 @@ def test_micro_parity_with_diffusers(reference, tmp_path):
         (16, 16, (3, 3, 3), 8),
         (4, 4, (3, 3, 3), 7),
         (4, 8, (3, 1, 1), 6),
+        (24, 3, (3, 3, 3), 10),
+        (64, 3, (1, 3, 3), 10),
     ],
 )
 def test_conv3d_formulations_match_a_3d_convolution(c_in, c_out, kernel, width):

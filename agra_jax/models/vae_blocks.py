@@ -40,10 +40,12 @@ class Conv3d(nn.Module):
 
     * ``I < 16``: the ``k_t`` taps are folded into the input channels (one conv over ``k_t * I``);
       otherwise one 2-D conv per tap, summed.
-    * ``O < 8`` (3x3, unit stride): space-to-depth by 2 along W (``[H, W, I] -> [H, W/2, 2I]``, block
-      kernel ``[3, 3, 2I, 2O]``): 4x faster on the micro VAE's 4-channel full-resolution convs.
+    * ``O < 8`` and at most 48 (folded) input channels (3x3, unit stride): space-to-depth by 2 along W
+      (``[H, W, I] -> [H, W/2, 2I]``, block kernel ``[3, 3, 2I, 2O]``, twice the multiply-adds): 4x faster
+      on the micro VAE's 4-channel full-resolution convs.
 
-    On accelerators both cost nothing; the real VAE (``base_dim`` 96) only folds its RGB ``conv_in``.
+    The real VAE (``base_dim`` 96) only folds its RGB ``conv_in``; its RGB ``conv_out`` reads 96 channels
+    and keeps the plain per-tap path.
     ``padding``: ``((t0, t1), (h0, h1), (w0, w1))`` zeros, applied before the (strided) convolution.
     """
 
@@ -91,10 +93,11 @@ for _wo in range(2):
 
 
 def _conv2d(x: jax.Array, kernel: jax.Array, strides: tuple[int, int], padding) -> jax.Array:
-    """NHWC 2-D convolution, ``kernel [kh, kw, I, O]``; space-to-depth along W when ``O < 8`` (see ``Conv3d``)."""
+    """NHWC 2-D convolution, ``kernel [kh, kw, I, O]``; space-to-depth along W when ``O < 8`` and ``I <= 48``
+    (see ``Conv3d``)."""
     n, h, w, c = x.shape
     kh, kw, _, o = kernel.shape
-    if o < 8 and kw == 3 and strides == (1, 1) and tuple(padding[1]) == (1, 1) and w % 2 == 0:
+    if o < 8 and c <= 48 and kw == 3 and strides == (1, 1) and tuple(padding[1]) == (1, 1) and w % 2 == 0:
         blocks = jnp.einsum("jbpw,hjco->hbpcwo", jnp.asarray(_W_BLOCKS, kernel.dtype), kernel)
         y = jax.lax.conv_general_dilated(
             x.reshape(n, h, w // 2, 2 * c),
