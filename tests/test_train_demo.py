@@ -145,26 +145,28 @@ def one_cli_test_at_a_time(tmp_path_factory):
 @pytest.mark.slow
 @pytest.mark.usefixtures("one_cli_test_at_a_time")
 def test_sigterm_and_kill9_resume_bit_exact(tmp_path):
+    # One device: signals and resume are what this pins (sharding is pinned elsewhere); XLA:CPU's in-process
+    # collectives between fake devices deadlocked here 2 runs in 3 (device threads in different all-reduces).
     steps = "--config.train.num_steps=8"
     work, ref = str(tmp_path / "run"), str(tmp_path / "ref")
-    proc = _cli(ref, steps)
+    proc = _cli(ref, steps, devices=1)
     assert proc.wait(timeout=900) == 0, _tail(proc)
     with open(proc.log_path) as fh:  # orbax's absl INFO lines (~200 a demo run) stay out of the CLI's output
         assert not [line for line in fh if re.match(r"I\d{4} .*checkpoint", line)], "orbax INFO lines printed"
     # SIGTERM after the first checkpoint: the process checkpoints where it is and exits cleanly
-    proc = _cli(work, steps)
+    proc = _cli(work, steps, devices=1)
     _wait_for(os.path.join(work, "checkpoints", "2", "params"), proc)
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=300) == 0
     steps_after_term = sorted(int(s) for s in os.listdir(os.path.join(work, "checkpoints")) if s.isdigit())
     assert steps_after_term[-1] >= 2 and steps_after_term[-1] < 8
     # kill -9 mid-run: restart resumes from the latest complete checkpoint
-    proc = _cli(work, steps)
+    proc = _cli(work, steps, devices=1)
     target = steps_after_term[-1] + 2 - steps_after_term[-1] % 2
     _wait_for(os.path.join(work, "checkpoints", str(target), "params"), proc)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=60)
-    proc = _cli(work, steps)
+    proc = _cli(work, steps, devices=1)
     assert proc.wait(timeout=900) == 0, _tail(proc)
     assert _losses(work) == _losses(ref)
 
