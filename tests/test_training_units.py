@@ -80,6 +80,39 @@ def test_frozen_group_has_no_state_and_never_moves():
     assert "lr_action" in metrics and "lr_video" not in metrics
 
 
+@jax.custom_vjp
+def _nan_gradient(w):
+    return w
+
+
+_nan_gradient.defvjp(lambda w: (w, None), lambda _, g: (jnp.full_like(g, jnp.nan),))
+
+
+def test_frozen_group_is_not_differentiated():
+    """``head_finetune`` must not run the video DiT's backward pass: a video-DiT gradient that would be
+    NaN (and make the guard skip the update) is never computed, so the head still trains."""
+
+    def loss(params, frozen, batch, rng):
+        video = {"video_dit": {"w": _nan_gradient(params["video_dit"]["w"])}}
+        return _loss({**params, **video}, frozen, batch, rng)
+
+    params = _params()
+    labels = param_labels(params, "head_finetune")
+    tx, schedules = make_optimizer(_optim_cfg(), 100, labels)
+    state = init_train_state(params, tx, jax.random.PRNGKey(0), ema=False)
+    step = jax.jit(make_train_step(loss, tx, labels, schedules))
+    for i in range(3):  # the warm-up starts at lr 0
+        state, metrics = step(state, None, _batch(i))
+        assert int(metrics["update_skipped"]) == 0
+    assert not np.allclose(state.params["action_dit"]["w"], params["action_dit"]["w"])
+    assert "grad_norm_action" in metrics and "grad_norm_frozen" not in metrics
+    joint = param_labels(params, "joint")
+    tx, schedules = make_optimizer(_optim_cfg(), 100, joint)
+    state = init_train_state(params, tx, jax.random.PRNGKey(0), ema=False)
+    _, metrics = jax.jit(make_train_step(loss, tx, joint, schedules))(state, None, _batch(1))
+    assert int(metrics["update_skipped"]) == 1  # the same loss, differentiated in the video DiT
+
+
 def test_nonfinite_guard_skips_exactly_one_update():
     params = _params()
     labels = param_labels(params, "joint")

@@ -86,7 +86,7 @@ def make_optimizer(optim_cfg, num_steps: int, labels: Mapping[str, Any]) -> tupl
 
 
 def group_grad_norms(grads: Mapping[str, Any], labels: Mapping[str, Any]) -> dict[str, jax.Array]:
-    """Global L2 norm of the gradient per label group (frozen groups included: they are zeroed later)."""
+    """Global L2 norm of the gradient per label group of the groups in ``grads``."""
     out = {}
     for key, sub in grads.items():
         group = jax.tree_util.tree_leaves(labels[key])[0]

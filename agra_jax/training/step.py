@@ -60,12 +60,23 @@ def make_train_step(
     """``train_step(state, frozen, batch) -> (state, metrics)``; jit it with shardings in the caller.
 
     ``loss_fn(params, frozen, batch, rng) -> (loss, aux)``; ``frozen`` holds the encoders that are not
-    trained (VAE, target encoder, text table) and is never differentiated.
+    trained (VAE, target encoder, text table) and is never differentiated. Parameter groups the stage
+    freezes (every leaf of ``labels[key]`` is ``"frozen"``) are not differentiated either: their
+    gradients are zeros, so ``head_finetune`` runs no video-DiT backward pass.
     """
+    frozen_keys = frozenset(k for k, sub in labels.items() if set(jax.tree_util.tree_leaves(sub)) == {"frozen"})
 
     def train_step(state: TrainState, frozen: Any, batch: Mapping[str, jax.Array]):
         rng = jax.random.fold_in(state.rng, state.step)
-        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, frozen, batch, rng)
+        fixed = {k: v for k, v in state.params.items() if k in frozen_keys}
+        trained = {k: v for k, v in state.params.items() if k not in frozen_keys}
+
+        def loss_of_trained(p):
+            return loss_fn({**p, **fixed}, frozen, batch, rng)
+
+        (loss, aux), grads = jax.value_and_grad(loss_of_trained, has_aux=True)(trained)
+        zeros = jax.tree_util.tree_map(jnp.zeros_like, fixed)
+        grads = {k: grads[k] if k in grads else zeros[k] for k in state.params}
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         finite = jnp.isfinite(loss) & _all_finite(grads)
@@ -88,7 +99,7 @@ def make_train_step(
             nonfinite_streak=streak,
             nonfinite_total=state.nonfinite_total + (1 - finite.astype(jnp.int32)),
         )
-        metrics = {"loss": loss, **aux, **group_grad_norms(grads, labels)}
+        metrics = {"loss": loss, **aux, **group_grad_norms({k: grads[k] for k in trained}, labels)}
         for group, schedule in schedules.items():
             metrics[f"lr_{group}"] = schedule(state.step)
         metrics["update_skipped"] = 1 - finite.astype(jnp.int32)

@@ -93,8 +93,13 @@ class WAMTask:
         self.stage = config.train.stage
         self.groups = trainable_groups(self.stage, self.cfg.freeze_backbone)
         self.freeze_backbone = self.cfg.freeze_backbone
+        # The loss the step differentiates. With the video DiT frozen (head_finetune, freeze_backbone),
+        # L_video has no gradient and L_agra reaches only the AGRA projector, which the policy never
+        # uses: both are dropped, and with them the video pass (head_pass="action_cond"), the target
+        # encoder and the VAE encoding of the future frames.
+        self.loss_cfg = self.cfg if self.groups["video"] else self.cfg.replace(lambda_video=0.0, agra=False)
         self.vae_cfg = vae_lib.vae_config(config.vae.preset, param_dtype=config.vae.dtype, dtype=config.vae.dtype)
-        self.target = TargetSpec.from_config(config.target, self.cfg) if self.cfg.agra else None
+        self.target = TargetSpec.from_config(config.target, self.cfg) if self.loss_cfg.agra else None
         self._check_shapes()
         self.stats = self._policy_assets()
         self.instructions = self.stats["instructions"]
@@ -182,7 +187,15 @@ class WAMTask:
         video = batch["video"]
         pixels = video.astype(jnp.float32) / 127.5 - 1.0
         vae = vae_lib.WanVAE(self.vae_cfg)
-        latents = vae_lib.normalize(vae.apply({"params": frozen["vae"]}, pixels, method="encode"))
+        if "video" in self.loss_cfg.pass_taps():
+            latents = vae_lib.normalize(vae.apply({"params": frozen["vae"]}, pixels, method="encode"))
+        else:  # only the condition frames are read (the future ones are noise): the causal VAE's first
+            # latent frames depend only on their own pixel frames; zeros stand in for the future ones.
+            c = self.loss_cfg.num_condition_frames
+            n_pixels = 1 + self.vae_cfg.temporal_compression * (c - 1)
+            cond = vae_lib.normalize(vae.apply({"params": frozen["vae"]}, pixels[:, :n_pixels], method="encode"))
+            future = (cond.shape[0], self.latent_grid[0] - c, *cond.shape[2:])
+            latents = jnp.concatenate([cond, jnp.zeros(future, cond.dtype)], axis=1)
         inputs = {
             "latents": jax.lax.stop_gradient(latents),
             "text": jnp.take(frozen["text"], batch["instruction_id"], axis=0).astype(jnp.float32),
@@ -200,7 +213,7 @@ class WAMTask:
         return inputs
 
     def loss_fn(self, params, frozen, batch, rng):
-        return compute_loss(self.cfg, params, self.model_inputs(frozen, batch), rng)
+        return compute_loss(self.loss_cfg, params, self.model_inputs(frozen, batch), rng)
 
     # ---------------------------------------------------------------- data
     def data_iterator(self, local_batch: int, process_index: int, process_count: int):
@@ -226,7 +239,7 @@ class WAMTask:
         t, h, w = self.latent_grid
         text_len = self.config.text.max_tokens
         video_fwd = flops_lib.video_dit_forward(cfg.video, (t, h, w), text_len)
-        passes = 1 + (cfg.head_pass == "action_cond")
+        passes = len(self.loss_cfg.pass_taps())
         video_mult = 3 if self.groups["video"] else 1
         n_tokens = t * (h // cfg.video.patch_size[1]) * (w // cfg.video.patch_size[2])
         bridge_layer = flops_lib.transformer_layer(n_tokens, b.width, b.width * b.ff_mult)

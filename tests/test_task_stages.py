@@ -1,0 +1,42 @@
+"""What the training task differentiates per stage: with the video DiT frozen (``head_finetune``,
+``freeze_backbone``) only the action loss is formed, from the condition frames alone."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+from conftest import demo_config, rel_err
+
+from agra_jax.models import vae as vae_lib
+from agra_jax.models.wam import compute_loss
+from agra_jax.training import mesh as mesh_lib
+from agra_jax.training.task import build_task
+
+
+def test_head_only_stage_encodes_the_condition_frames_only(tmp_path):
+    cfg = demo_config(stage="head_finetune")
+    task = build_task(cfg, str(tmp_path))
+    assert task.loss_cfg.pass_taps().keys() == {"action_cond"} and task.target is None
+    assert task.cfg.agra and task.cfg.lambda_video > 0  # the parameters (checkpoint layout) are unchanged
+    params = mesh_lib.unbox(jax.jit(task.init_params)(jax.random.PRNGKey(0)))
+    assert "agra_projector" in params
+    frozen = mesh_lib.unbox(task.init_frozen())
+    batch = next(task.data_iterator(3, 0, 1))
+    assert "target_classes" not in batch
+    rng = jax.random.PRNGKey(1)
+    loss, metrics = jax.jit(task.loss_fn)(params, frozen, batch, rng)
+    assert set(metrics) == {"loss_action", "loss"}
+
+    # The same loss from the latents of every frame: the future latents are never read.
+    inputs = jax.jit(task.model_inputs)(frozen, batch)
+    assert np.all(np.asarray(inputs["latents"][:, 1:]) == 0)
+    pixels = np.asarray(batch["video"], np.float32) / 127.5 - 1.0
+    vae = vae_lib.WanVAE(task.vae_cfg)
+    full = vae_lib.normalize(jax.jit(lambda v, x: vae.apply(v, x, method="encode"))({"params": frozen["vae"]}, pixels))
+    assert rel_err(inputs["latents"][:, :1], full[:, :1]) <= 1e-5  # the causal VAE's first latent frame
+    inputs["latents"] = full
+    ref, _ = jax.jit(lambda p, x, r: compute_loss(task.loss_cfg, p, x, r))(params, inputs, rng)
+    assert rel_err(loss, ref) <= 1e-5
+
+    joint = build_task(demo_config(stage="joint"), str(tmp_path))
+    assert joint.loss_cfg is joint.cfg and joint.loss_cfg.pass_taps().keys() == {"video", "action_cond"}
