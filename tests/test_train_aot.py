@@ -72,3 +72,23 @@ def test_impossible_combinations_fail_before_compile(toy_source):
         _config("real", "stage=pretrain")
     with pytest.raises(ValueError, match="unknown"):
         _config("real", "colour=red")
+
+
+@pytest.mark.parametrize("target", ["segmentation", "dinov2"])
+def test_abstract_batch_is_the_loaders_batch(toy_source, target):
+    """The AOT batch (memory benchmark, AOT test) has every key, shape and dtype the loader yields."""
+
+    from agra_jax.training.aot import abstract_batch, lower_train_step
+    from agra_jax.training.mesh import make_mesh
+    from agra_jax.training.task import build_task
+
+    source, stats, workdir = toy_source
+    cfg = _config("demo", f"target={target}")
+    cfg.toyworld.enabled = False
+    cfg.data.sources = [source]
+    cfg.data.stats_path = stats
+    task = build_task(cfg, workdir)
+    real = next(task.data_iterator(3, 0, 1))
+    abstract = abstract_batch(task, 3)
+    assert {k: (v.shape, v.dtype) for k, v in abstract.items()} == {k: (v.shape, v.dtype) for k, v in real.items()}
+    lower_train_step(task, cfg, make_mesh((1, 1, 1, 1)))

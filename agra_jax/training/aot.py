@@ -34,6 +34,7 @@ def abstract_frozen(task) -> tuple[dict, dict]:
 
 
 def abstract_batch(task, global_batch: int) -> dict:
+    """``ShapeDtypeStruct`` of every key the task's loader yields (``agra_jax.data.pipeline``)."""
     d, a = task.data_config, task.cfg.action
     h, w = d.image_size
     batch = {
@@ -44,7 +45,11 @@ def abstract_batch(task, global_batch: int) -> dict:
         "action_mask": ((global_batch, a.action_horizon, a.max_action_dim), jnp.float32),
         "embodiment_id": ((global_batch,), jnp.int32),
         "instruction_id": ((global_batch,), jnp.int32),
+        "episode_index": ((global_batch,), jnp.int32),
+        "frame_index": ((global_batch,), jnp.int32),
     }
+    if task.target is not None and task.target.kind == "segmentation":  # SegmentationIterator's class maps
+        batch["target_classes"] = ((global_batch, task.latent_grid[0], h, w), jnp.uint8)
     return {k: jax.ShapeDtypeStruct(shape, dtype) for k, (shape, dtype) in batch.items()}
 
 
