@@ -226,3 +226,37 @@ def test_env_api_and_chunked_policies(tmp_path):
     assert img.shape == (3 * (64 * 2 + 4 + 12), 5 * (96 * 2 + 4), 3)
     # a success border is green: the pixel left of the first tile of row 0
     assert tuple(img[12, 0]) == (30, 160, 60)
+
+
+class _FakePolicy:
+    """The :class:`agra_jax.policy.Policy` surface ``image_reliance`` uses; ``sees`` picks whether the
+    actions depend on the image."""
+
+    image_size = (64, 96)
+
+    def __init__(self, sees: bool):
+        self.sees = sees
+
+    def action_noise_shape(self, b):
+        return (b, 4, 3)
+
+    def video_noise_shape(self, b):
+        return (b, 1, 8, 12, 4)
+
+    def sample_normalized(self, obs, *, action_noise, video_noise):
+        out = 0.1 * action_noise + np.asarray(obs["state"])[:, None, :3]
+        if self.sees:  # where the red pixels are
+            red = (obs["image"][..., 0] > 180) & (obs["image"][..., 1] < 80)
+            out = out + red.mean(axis=(1, 2))[:, None, None] * 50.0
+        return out
+
+
+def test_image_reliance_tells_a_blind_policy_from_a_seeing_one():
+    from agra_jax.toyworld.reliance import image_reliance
+
+    blind = image_reliance(_FakePolicy(False), "id", episodes=12, seed=3)
+    assert blind["image_swap_change"] == 0.0 and blind["noise_change"] > 0 and blind["image_reliance"] == 0.0
+    seeing = image_reliance(_FakePolicy(True), "id", episodes=12, seed=3)
+    assert seeing["image_reliance"] > 1.0
+    with pytest.raises(ValueError, match="2 episodes"):
+        image_reliance(_FakePolicy(True), "id", episodes=1)

@@ -16,6 +16,7 @@ import numpy as np
 
 from agra_jax.toyworld.env import rollout, save_rollout_grid
 from agra_jax.toyworld.lerobot_writer import write_dataset
+from agra_jax.toyworld.reliance import image_reliance
 
 log = logging.getLogger("agra_jax.toyworld")
 
@@ -77,7 +78,8 @@ class ClosedLoopPolicy:
 def evaluate(
     checkpoint: str, splits, episodes: int, out_dir: str, *, seed: int = 1000, execute: int = 8, horizon: int = 60
 ) -> dict:
-    """Closed-loop success per split; writes ``eval.json`` and one PNG grid per split into ``out_dir``."""
+    """Closed-loop success per split and :func:`image_reliance` on the same scenes; writes ``eval.json``
+    and one PNG grid per split into ``out_dir``."""
     from agra_jax.policy import load_policy
 
     policy = load_policy(checkpoint)
@@ -90,16 +92,18 @@ def evaluate(
             ClosedLoopPolicy(policy, execute, seed), split, episodes, seed=seed, horizon=horizon, height=h, width=w
         )
         grid = save_rollout_grid(os.path.join(out_dir, f"rollouts_{split}.png"), result)
+        reliance = image_reliance(policy, split, max(episodes, 2), seed)
         report["splits"][split] = {
             "success": float(result.success_rate),
             "grasp": float(result.grasp_rate),
+            **reliance,
             "grid": str(grid),
             "mean_length": float(np.mean(result.lengths)),
             "seconds": time.time() - t0,
         }
         print(
-            f"{split:10s} success {result.success_rate:.3f} (grasped the instructed object {result.grasp_rate:.3f})"
-            f" over {episodes} episodes  ({grid})"
+            f"{split:10s} success {result.success_rate:.3f} (grasped the instructed object {result.grasp_rate:.3f},"
+            f" image reliance {reliance['image_reliance']:.2f}) over {episodes} episodes  ({grid})"
         )
     with open(os.path.join(out_dir, "eval.json"), "w") as fh:
         json.dump(report, fh, indent=2)
