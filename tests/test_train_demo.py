@@ -40,10 +40,15 @@ def test_demo_checkpoint_has_everything(demo_checkpoint):
     for key in ("loss", "loss_video", "loss_action", "loss_agra", "lr", "step_time_s", "tflops_per_device"):
         assert key in records[0], key
     assert all(np.isfinite(r["loss"]) for r in records)
-    report = json.load(open(os.path.join(demo_checkpoint, "eval", "eval.json")))
-    assert set(report["splits"]) == {"id", "semantic", "instance", "attribute"}
-    for split in report["splits"].values():
-        assert 0 <= split["success"] <= 1 and np.isfinite(split["image_reliance"]) and split["noise_change"] > 0
+
+
+def test_closed_loop_evaluation_report(demo_checkpoint, tmp_path):
+    from agra_jax.toyworld.demo import evaluate
+
+    evaluate(demo_checkpoint, ["semantic"], 1, str(tmp_path), execute=16)
+    split = json.load(open(tmp_path / "eval.json"))["splits"]["semantic"]
+    assert 0 <= split["success"] <= 1 and 0 <= split["grasp"] <= 1 and os.path.exists(split["grid"])
+    assert np.isfinite(split["image_reliance"]) and split["noise_change"] > 0
 
 
 def test_stop_and_resume_equals_uninterrupted(tmp_path, demo_checkpoint):

@@ -187,6 +187,7 @@ def train(config, workdir: str, task) -> dict[str, Any]:
                     dt = (time.perf_counter() - timer) / steps_since_log
                     timer, steps_since_log = time.perf_counter(), 0
                     scalars = {k: float(np.asarray(v)) for k, v in metrics.items()}
+                    scalars.setdefault("loss_video", None)  # not formed with the video DiT frozen
                     scalars.setdefault("loss_agra", None)
                     scalars["lr"] = scalars.get("lr_action", scalars.get("lr_video"))
                     scalars["step_time_s"] = dt

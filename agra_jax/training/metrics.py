@@ -1,7 +1,8 @@
 """Metric writers (JSONL, TensorBoard, console) and MFU bookkeeping.
 
 ``WORKDIR/metrics.jsonl`` holds one JSON object per logged step with at least ``step``, ``loss``,
-``loss_video``, ``loss_action``, ``loss_agra`` (null when AGRA is off), ``lr``, ``step_time_s``.
+``loss_video`` (null with the video DiT frozen), ``loss_action``, ``loss_agra`` (null when AGRA is off or the
+video DiT is frozen), ``lr``, ``step_time_s``.
 """
 
 from __future__ import annotations
