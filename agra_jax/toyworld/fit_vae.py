@@ -29,7 +29,7 @@ from agra_jax.toyworld.env import ToyWorldEnv
 from agra_jax.toyworld.expert import ExpertPolicy
 from agra_jax.toyworld.world import CLASSES
 
-FOREGROUND = np.isin(np.arange(len(CLASSES)), [CLASSES.index(c) for c in CLASSES[2:]])  # robot, box, shapes
+FOREGROUND = np.arange(len(CLASSES)) >= CLASSES.index("robot")  # by class id: robot, box, the shapes
 
 
 def expert_clips(episodes: int, seed: int, height: int, width: int) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -192,7 +192,7 @@ class WAMTask:
         else:  # only the condition frames are read (the future ones are noise): the causal VAE's first
             # latent frames depend only on their own pixel frames; zeros stand in for the future ones.
             c = self.loss_cfg.num_condition_frames
-            n_pixels = 1 + self.vae_cfg.temporal_compression * (c - 1)
+            n_pixels = self.vae_cfg.video_shape((1, c, 1, 1, self.vae_cfg.z_dim))[1]
             cond = vae_lib.normalize(vae.apply({"params": frozen["vae"]}, pixels[:, :n_pixels], method="encode"))
             future = (cond.shape[0], self.latent_grid[0] - c, *cond.shape[2:])
             latents = jnp.concatenate([cond, jnp.zeros(future, cond.dtype)], axis=1)
