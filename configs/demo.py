@@ -8,6 +8,7 @@ Args after ``:``: ``variant`` (paper variant), ``target`` (segmentation | dinov2
 """
 
 from agra_jax.config_defaults import base_config, parse_arg
+from agra_jax.toyworld.fit_vae import MICRO_VAE
 
 
 def get_config(arg: str | None = None):
@@ -26,6 +27,7 @@ def get_config(arg: str | None = None):
     c.model.num_embodiments = 2
     c.model.lambda_agra = 0.1
     c.vae.preset = "micro"
+    c.init.vae = MICRO_VAE  # fitted to toy-world clips (agra_jax.toyworld.fit_vae), as a real run starts from Wan's
     c.vae.dtype = "float32"
     c.target.kind = args.get("target", "segmentation")
     c.target.size = "tiny"

@@ -1,4 +1,5 @@
-"""The toy world's VAE fit: the latent standardisation is exact, and a fit writes weights ``init.vae`` loads."""
+"""The toy world's VAE fit: the latent standardisation is exact, a fit writes weights ``init.vae`` loads, and the
+shipped fitted VAE (the demo's default) keeps the scene that a random one discards."""
 
 from __future__ import annotations
 
@@ -8,9 +9,14 @@ import ml_collections
 import numpy as np
 from conftest import rel_err
 
-from agra_jax.convert.jax_params import save_converted
+import json
+import os
+
+from agra_jax.convert.export import export_vae
 from agra_jax.models import vae as vae_lib
-from agra_jax.toyworld.fit_vae import expert_clips, fit, standardize
+from agra_jax.toyworld.env import ToyWorldEnv
+from agra_jax.toyworld.fit_vae import FOREGROUND, MICRO_VAE, expert_clips, fit, standardize
+from agra_jax.training.frozen import vae_params
 
 
 def test_fit_standardize_and_load(tmp_path):
@@ -31,11 +37,37 @@ def test_fit_standardize_and_load(tmp_path):
     np.testing.assert_allclose(z.mean(0), 0.0, atol=1e-4)
     np.testing.assert_allclose(z.std(0), 1.0, rtol=1e-3)
 
-    from agra_jax.training.frozen import vae_params
-
-    save_converted(str(tmp_path / "vae"), "wan_vae", cfg, std)
-    config = ml_collections.ConfigDict({"init": {"vae": str(tmp_path / "vae")}, "vae": {"dtype": "float32"}})
-    config.train = {"seed": 0}
-    loaded = vae_params(config, cfg)
+    export_vae(std, cfg.replace(dtype="float32", param_dtype="float32"), str(tmp_path / "vae"))
+    loaded = vae_params(_config(str(tmp_path / "vae")), cfg)
     assert jax.tree_util.tree_structure(loaded) == jax.tree_util.tree_structure(std)
     np.testing.assert_array_equal(loaded["quant_conv"]["kernel"], std["quant_conv"]["kernel"])
+
+
+def _config(vae_path: str) -> ml_collections.ConfigDict:
+    config = ml_collections.ConfigDict({"init": {"vae": vae_path}, "vae": {"dtype": "float32"}})
+    config.train = {"seed": 0}
+    return config
+
+
+def test_shipped_micro_vae_keeps_the_scene():
+    """On held-out scenes (evaluation seed, not the fit's) the shipped VAE's normalised latents have unit-scale
+    statistics and it reconstructs the robot/boxes/objects far better than the random VAE the demo used before."""
+    with open(os.path.join(MICRO_VAE, "fit.json")) as fh:
+        assert json.load(fh)["args"]["steps"] > 0
+    cfg = vae_lib.vae_config("micro", dtype="float32", param_dtype="float32")
+    fitted = vae_params(_config(MICRO_VAE), cfg)
+    random = vae_params(_config(""), cfg)
+    env = ToyWorldEnv("id", seed=1000)
+    frames = np.stack([env.reset(ep)["image"] for ep in range(6)])  # 6 scenes, one frame each
+    masks = np.stack([FOREGROUND[env.reset(ep)["class_map"]] for ep in range(6)])
+    x = jnp.asarray(frames[:, None], jnp.float32) / 127.5 - 1.0
+    vae = vae_lib.WanVAE(cfg)
+    z = np.asarray(vae_lib.normalize(vae.apply({"params": fitted}, x, method="encode"))).reshape(-1, cfg.z_dim)
+    assert np.all(np.abs(z.mean(0)) < 0.6) and np.all((z.std(0) > 0.4) & (z.std(0) < 2.5)), (z.mean(0), z.std(0))
+
+    def foreground_error(params):
+        err = np.square(np.asarray(vae.apply({"params": params}, x))[:, 0] - np.asarray(x)[:, 0]).mean(-1)
+        return float(err[masks].mean())
+
+    fitted_err, random_err = foreground_error(fitted), foreground_error(random)
+    assert fitted_err < 0.25 * random_err, (fitted_err, random_err)

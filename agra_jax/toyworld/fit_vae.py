@@ -3,18 +3,23 @@ from NVIDIA's (no VAE weights can be downloaded here, and a randomly initialised
 scene: a linear probe finds the objects' tokens in 14-18 % of held-out scenes from its latents, 52 % from
 the pixels).
 
-    python -m agra_jax.toyworld.fit_vae --out=agra_jax/toyworld/assets/micro_vae --steps=3000
+    python -m agra_jax.toyworld.fit_vae --out=agra_jax/toyworld/assets/micro_vae --steps=4800
 
 Training clips: expert rollouts of the ``id`` split (TRAIN textures only, data seed ``--seed``, which the
 evaluation never uses), ``--frames`` consecutive frames at random crops of ``--crop`` pixels (the VAE is
 convolutional). Loss: per-pixel squared error of the reconstruction, weighted ``1 + object_weight`` on the
 pixels of the robot, boxes and objects (the renderer's class map), so the 16-channel latents keep the small
-objects rather than the table texture. Output: a ``to-jax`` weights directory (``init.vae`` reads it).
+objects rather than the table texture. Output: a diffusers ``AutoencoderKLWan`` directory (``config.json``
++ ``diffusion_pytorch_model.safetensors``, fp32; ``init.vae`` and diffusers both read it) and ``fit.json``
+(the command's arguments and losses). The demo's default ``init.vae`` is the one shipped in
+``agra_jax/toyworld/assets/micro_vae`` (:data:`MICRO_VAE`), written by the command above.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import time
 
 import flax.linen as nn
@@ -23,12 +28,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from agra_jax.convert.jax_params import save_converted
+from agra_jax.convert.export import export_vae
 from agra_jax.models import vae as vae_lib
 from agra_jax.toyworld.env import ToyWorldEnv
 from agra_jax.toyworld.expert import ExpertPolicy
 from agra_jax.toyworld.world import CLASSES
 
+MICRO_VAE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "micro_vae")
 FOREGROUND = np.arange(len(CLASSES)) >= CLASSES.index("robot")  # by class id: robot, box, the shapes
 
 
@@ -146,10 +152,13 @@ def main(argv: list[str] | None = None) -> None:
     rng = np.random.default_rng(args.seed)
     clips = np.stack([f[s : s + 5] for f, _ in episodes if len(f) >= 5 for s in rng.integers(0, len(f) - 4, 4)])
     params = standardize(cfg, jax.device_get(params), clips)
-    save_converted(args.out, "wan_vae", cfg, params)
+    export_vae(params, cfg.replace(dtype="float32", param_dtype="float32"), args.out)
+    first, last = float(np.mean(history[:20])), float(np.mean(history[-20:]))
+    with open(os.path.join(args.out, "fit.json"), "w") as fh:
+        json.dump({"args": vars(args), "weighted_loss": [first, last], "seconds": time.time() - t0}, fh, indent=2)
     print(
         f"{args.preset} VAE, {args.steps} steps on {len(episodes)} episodes: weighted loss "
-        f"{np.mean(history[:20]):.4f} -> {np.mean(history[-20:]):.4f} ({time.time() - t0:.0f} s) -> {args.out}"
+        f"{first:.4f} -> {last:.4f} ({time.time() - t0:.0f} s) -> {args.out}"
     )
 
 

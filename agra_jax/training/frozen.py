@@ -29,14 +29,16 @@ log = logging.getLogger("agra_jax.train")
 _COMPUTE_FIELDS = {"dtype", "param_dtype", "remat", "attention_impl", "qk_norm_eps"}
 
 
-def _load_weights(kind: str, path: str):
+def _load_weights(kind: str, path: str, **overrides: Any):
+    """``(config dict, params)``; ``overrides`` go to the PyTorch loader (``param_dtype="float32"`` keeps the
+    file's values exact: the VAE / encoder loaders default to bf16, and the caller casts to the run's dtype)."""
     from agra_jax.convert import load_torch
     from agra_jax.convert.jax_params import is_converted, load_converted
 
     if is_converted(path):
         _, cfg, params = load_converted(path, expected_kind=kind)
         return cfg, params
-    module, variables = load_torch(kind, path)
+    module, variables = load_torch(kind, path, **overrides)
     return dataclasses.asdict(module.cfg), variables["params"]
 
 
@@ -62,7 +64,7 @@ def _cast(tree: Any, dtype: str) -> Any:
 def vae_params(config, vae_cfg) -> Any:
     """Frozen VAE parameters from ``init.vae`` (or a seeded random init), in ``vae.dtype``."""
     if config.init.vae:
-        cfg, params = _load_weights("wan_vae", config.init.vae)
+        cfg, params = _load_weights("wan_vae", config.init.vae, param_dtype="float32")
         _check_same_architecture("init.vae", cfg, vae_cfg, config.init.vae)
     else:
         log.warning("init.vae is empty: the Wan2.1 VAE is RANDOMLY initialised (fine for the toy world only)")
@@ -73,7 +75,7 @@ def vae_params(config, vae_cfg) -> Any:
 def target_params(config, spec) -> Any:
     """Frozen AGRA target-encoder parameters from ``init.target`` (or a seeded random init)."""
     if config.init.target:
-        cfg, params = _load_weights(spec.kind, config.init.target)
+        cfg, params = _load_weights(spec.kind, config.init.target, param_dtype="float32")
         _check_same_architecture("init.target", cfg, spec.encoder, config.init.target)
     else:
         log.warning("init.target is empty: the %s target encoder is RANDOMLY initialised", spec.kind)
