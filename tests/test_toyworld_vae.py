@@ -3,14 +3,14 @@ shipped fitted VAE (the demo's default) keeps the scene that a random one discar
 
 from __future__ import annotations
 
+import json
+import os
+
 import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
 from conftest import rel_err
-
-import json
-import os
 
 from agra_jax.convert.export import export_vae
 from agra_jax.models import vae as vae_lib
