@@ -11,9 +11,9 @@ State (float32 ``[4]``): ``hand_x, hand_y`` (world units, inside ``TABLE``), ``g
 Action (float32 ``[3]``): ``dx, dy`` in ``[-1, 1]`` (fraction of ``MAX_STEP`` world units per step; values
 outside are clipped) and ``grip`` in ``[0, 1]``, the commanded closure; the gripper moves towards it by at
 most ``GRIP_RATE`` per step. An object is grasped when the grip crosses 0.5 upwards with the hand centre
-within ``GRASP_RADIUS`` of it, and released when the grip falls below 0.5. An object is inside a box
-when its centre lies in the box's inner square. Success: the instructed object rests (not held) inside
-the instructed box.
+within ``GRASP_RADIUS`` of it (its centre between the open fingers), and released when the grip falls below
+0.5. An object is inside a box when its centre lies in the box's inner square. Success: the instructed
+object rests (not held) inside the instructed box.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ CONTAINER_HALF = 0.13
 CONTAINER_RIM = 0.03
 MAX_STEP = 0.055
 GRIP_RATE = 0.5
-GRASP_RADIUS = 0.06
+GRASP_RADIUS = 0.095  # half the open fingers' gap (render.OPEN_GAP): the object's centre lies between them
 MAX_OBJECTS, MAX_CONTAINERS = 4, 2
 
 SHAPES = ("ball", "cube", "triangle", "diamond", "cross", "star")
