@@ -170,7 +170,7 @@ class Policy:
         cfg, vae = self.cfg, vae_lib.WanVAE(self.vae_cfg)
 
         def run(params, vae_params, text, image, state, state_mask, emb, action_noise, video_noise):
-            pixels = image[:, None].astype(jnp.float32) / 127.5 - 1.0
+            pixels = vae_lib.pixels_to_unit(image[:, None])
             latents = vae_lib.normalize(vae.apply({"params": vae_params}, pixels, method="encode"))
             return sample_actions(
                 cfg,

@@ -53,7 +53,7 @@ def bench_infer(
         return sample_actions(cfg, p, obs_latents, text, state, emb, action_noise=action_noise, video_noise=video_noise)
 
     def policy_fn(p, vp, image, text, state, emb, action_noise, video_noise):
-        pixels = image[:, None].astype(jnp.float32) / 127.5 - 1.0
+        pixels = vae_lib.pixels_to_unit(image[:, None])
         latents = vae_lib.normalize(vae.apply(vp, pixels, method="encode"))
         return model_fn(p, latents, text, state, emb, action_noise, video_noise)
 

@@ -50,7 +50,7 @@ class Passes:
     @functools.cached_property
     def _encode(self):
         def run(vae_params, video):
-            pixels = video.astype(F32) / 127.5 - 1.0
+            pixels = vae_lib.pixels_to_unit(video)
             return vae_lib.normalize(self.vae.apply({"params": vae_params}, pixels, method="encode"))
 
         return jax.jit(run)
@@ -65,7 +65,7 @@ class Passes:
     def _decode(self):
         def run(vae_params, latents):
             video = self.vae.apply({"params": vae_params}, vae_lib.denormalize(latents), method="decode")
-            return jnp.round((video + 1.0) * 127.5).astype(jnp.uint8)
+            return vae_lib.unit_to_pixels(video)
 
         return jax.jit(run)
 

@@ -46,6 +46,16 @@ LATENTS_STD = (
 _DTYPES = ("float32", "bfloat16")
 
 
+def pixels_to_unit(video):
+    """uint8 pixels ``[..., 3]`` -> float32 in ``[-1, 1]`` (the VAE's input); numpy in, numpy out; jax, jax."""
+    return video.astype("float32") / 127.5 - 1.0
+
+
+def unit_to_pixels(video: jax.Array) -> jax.Array:
+    """``decode``'s output in ``[-1, 1]`` -> uint8 pixels (rounded)."""
+    return jnp.round((video + 1.0) * 127.5).astype(jnp.uint8)
+
+
 def normalize(mean: jax.Array) -> jax.Array:
     """Posterior mean ``[..., 16]`` -> DiT latent ``(mean - latents_mean) / latents_std`` (fp32)."""
     _check_channels(mean.shape, "normalize")

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from agra_jax.toyworld.world import MAX_STEP
+from agra_jax.toyworld.world import ACTION_HIGH, ACTION_LOW, MAX_STEP
 
 GOAL_TOL = 0.01
 
@@ -44,6 +44,23 @@ class ExpertPolicy:
         if np.linalg.norm(goal - hand) <= GOAL_TOL:
             return np.array([0.0, 0.0, 1.0 if grip < 0.5 else 0.0], np.float32)
         return self._move(hand, goal, 0.0)
+
+
+def expert_episode(env, episode_seed: int, noise: float, seed: int) -> tuple[list[dict], np.ndarray, list[dict]]:
+    """One expert episode of ``env`` (a ``ToyWorldEnv``) from ``env.reset(episode_seed)`` until done:
+    ``(observations [T + 1] with the final one, actions float32 [T, 3] clipped to the valid box, step infos [T])``.
+    The expert's noise stream is seeded by ``(seed, episode_seed)``; every demonstration in the toy world (the
+    LeRobot writer, the goal oracle, the VAE fit) is drawn here."""
+    obs = env.reset(episode_seed)
+    policy = ExpertPolicy(noise, seed=(seed, episode_seed))
+    observations, actions, infos, done = [obs], [], [], False
+    while not done:
+        a = np.clip(policy(obs), ACTION_LOW, ACTION_HIGH).astype(np.float32)
+        obs, _, done, info = env.step(a)
+        observations.append(obs)
+        actions.append(a)
+        infos.append(info)
+    return observations, np.stack(actions), infos
 
 
 class RandomPolicy:

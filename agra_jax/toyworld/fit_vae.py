@@ -31,7 +31,7 @@ import optax
 from agra_jax.convert.export import export_vae
 from agra_jax.models import vae as vae_lib
 from agra_jax.toyworld.env import ToyWorldEnv
-from agra_jax.toyworld.expert import ExpertPolicy
+from agra_jax.toyworld.expert import expert_episode
 from agra_jax.toyworld.world import CLASSES
 
 MICRO_VAE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "micro_vae")
@@ -42,13 +42,10 @@ def expert_clips(episodes: int, seed: int, height: int, width: int) -> list[tupl
     """Per expert episode ``(frames uint8 [T, H, W, 3], foreground bool [T, H, W])``."""
     env, out = ToyWorldEnv("id", seed, height, width), []
     for ep in range(episodes):
-        obs, policy, done = env.reset(ep), ExpertPolicy(0.1, seed=(seed, ep)), False
-        ims, masks = [obs["image"]], [FOREGROUND[obs["class_map"]]]
-        while not done:
-            obs, _, done, _ = env.step(policy(obs))
-            ims.append(obs["image"])
-            masks.append(FOREGROUND[obs["class_map"]])
-        out.append((np.stack(ims), np.stack(masks)))
+        observations, _, _ = expert_episode(env, ep, noise=0.1, seed=seed)
+        out.append(
+            (np.stack([o["image"] for o in observations]), FOREGROUND[np.stack([o["class_map"] for o in observations])])
+        )
     return out
 
 
@@ -100,7 +97,7 @@ def fit(
             s = rng.integers(0, len(frames) - clip_frames + 1)
             y, x = rng.integers(0, h - ch + 1), rng.integers(0, w - cw + 1)
             win = (slice(s, s + clip_frames), slice(y, y + ch), slice(x, x + cw))
-            clips.append(frames[win].astype(np.float32) / 127.5 - 1.0)
+            clips.append(vae_lib.pixels_to_unit(frames[win]))
             weights.append(1.0 + object_weight * fg[win])
         params, opt, value = step(
             params, opt, jnp.asarray(np.stack(clips)), jnp.asarray(np.stack(weights), jnp.float32)
@@ -117,7 +114,7 @@ def standardize(cfg: vae_lib.VAEConfig, params: dict, clips: np.ndarray) -> dict
     while ``decode(encode(x))`` is unchanged: ``z' = a z + d`` out, ``W_post' = W_post / a`` and
     ``b_post' = b_post - W_post' d`` in. ``clips`` uint8 ``[N, T, H, W, 3]``."""
     vae = vae_lib.WanVAE(cfg.replace(dtype="float32", param_dtype="float32"))
-    x = jnp.asarray(clips, jnp.float32) / 127.5 - 1.0
+    x = vae_lib.pixels_to_unit(jnp.asarray(clips))
     z = np.asarray(jax.jit(lambda p, x: vae.apply({"params": p}, x, method="encode"))(params, x))
     z = z.reshape(-1, cfg.z_dim).astype(np.float64)
     mu, sd = z.mean(0), z.std(0) + 1e-6

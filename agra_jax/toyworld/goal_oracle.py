@@ -32,7 +32,7 @@ from agra_jax import flow, losses
 from agra_jax.models.action_dit import ActionDiT
 from agra_jax.models.wam_config import wam_config
 from agra_jax.toyworld.env import RolloutResult, ToyWorldEnv, rollout
-from agra_jax.toyworld.expert import ExpertPolicy
+from agra_jax.toyworld.expert import expert_episode
 
 STATES = ("goal", "plain", "entities")
 ENTITY_TOKENS = 7  # hand + instructed object + instructed box + up to 3 other objects + 1 other box
@@ -75,15 +75,9 @@ def expert_windows(split: str, episodes: int, seed: int, horizon: int, state: st
     env, states, tokens, chunks, masks = ToyWorldEnv(split, seed), [], [], [], []
     width = wam_config("toy").action.cross_attention_dim
     for ep in range(episodes):
-        obs, policy, done = env.reset(ep), ExpertPolicy(noise, seed=(seed, ep)), False
-        feats, toks, acts = [], [], []
-        while not done:
-            a = policy(obs)
-            feats.append(state_features(obs, state))
-            toks.append(entity_tokens(obs, state, width))
-            acts.append(a)
-            obs, _, done, _ = env.step(a)
-        acts = np.stack(acts)
+        observations, acts, _ = expert_episode(env, ep, noise, seed)
+        feats = [state_features(obs, state) for obs in observations[:-1]]
+        toks = [entity_tokens(obs, state, width) for obs in observations[:-1]]
         for t in range(len(acts)):
             steps = np.arange(t, t + horizon)
             states.append(feats[t])

@@ -31,7 +31,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from agra_jax.toyworld.env import DEFAULT_HORIZON, ToyWorldEnv
-from agra_jax.toyworld.expert import ExpertPolicy
+from agra_jax.toyworld.expert import expert_episode
 from agra_jax.toyworld.render import TEXTURES
 from agra_jax.toyworld.splits import sample_scene
 from agra_jax.toyworld.world import (
@@ -221,29 +221,18 @@ def write_dataset(
     while len(ep_rows) < episodes:
         if ep_seed >= 2 * episodes + 100:
             raise WorldError(f"{split}: the expert failed on {len(skipped)} of {ep_seed} episode seeds")
-        obs = env.reset(ep_seed)
-        policy = ExpertPolicy(expert_noise, seed=(seed, ep_seed))
-        imgs, states, actions, masks, rewards = [], [], [], [], []
-        done, info = False, {"success": False}
-        while True:
-            imgs.append(obs["image"])
-            states.append(obs["state"])
-            masks.append((obs["class_map"], obs["instance_map"], obs["mask"]))
-            if done:
-                actions.append(np.zeros(3, np.float32))
-                rewards.append(float(info["success"]))
-                break
-            a = np.clip(policy(obs), ACTION_LOW, ACTION_HIGH).astype(np.float32)
-            obs, _, done, info = env.step(a)
-            actions.append(a)
-            rewards.append(float(info["success"]))
-        if not info["success"]:
+        observations, taken, infos = expert_episode(env, ep_seed, expert_noise, seed)
+        if not infos[-1]["success"]:
             skipped.append(ep_seed)
             ep_seed += 1
             continue
-        ep, scene, n = len(ep_rows), env.scene, len(imgs)
+        # One row per observation; the final one gets a zero action and repeats the last step's reward.
+        rewards = [float(i["success"]) for i in infos] + [float(infos[-1]["success"])]
+        masks = [(o["class_map"], o["instance_map"], o["mask"]) for o in observations]
+        ep, scene, n = len(ep_rows), env.scene, len(observations)
         task = tasks.setdefault(scene.instruction, len(tasks))
-        state, action, frames = np.stack(states), np.stack(actions), np.stack(imgs)
+        state, frames = np.stack([o["state"] for o in observations]), np.stack([o["image"] for o in observations])
+        action = np.concatenate([taken, np.zeros((1, 3), np.float32)])
         chunk = ep // CHUNK_SIZE
         data_file = root / DATA_PATH.format(episode_chunk=chunk, episode_index=ep)
         data_file.parent.mkdir(parents=True, exist_ok=True)

@@ -185,7 +185,7 @@ class WAMTask:
     def model_inputs(self, frozen: dict, batch: dict) -> dict:
         """uint8 video etc. -> the :func:`compute_loss` batch (latents, text, agra_target, ...)."""
         video = batch["video"]
-        pixels = video.astype(jnp.float32) / 127.5 - 1.0
+        pixels = vae_lib.pixels_to_unit(video)
         vae = vae_lib.WanVAE(self.vae_cfg)
         if "video" in self.loss_cfg.pass_taps():
             latents = vae_lib.normalize(vae.apply({"params": frozen["vae"]}, pixels, method="encode"))
