@@ -62,11 +62,13 @@ def test_shipped_micro_vae_keeps_the_scene():
     masks = np.stack([FOREGROUND[env.reset(ep)["class_map"]] for ep in range(6)])
     x = jnp.asarray(frames[:, None], jnp.float32) / 127.5 - 1.0
     vae = vae_lib.WanVAE(cfg)
-    z = np.asarray(vae_lib.normalize(vae.apply({"params": fitted}, x, method="encode"))).reshape(-1, cfg.z_dim)
+    encode = jax.jit(lambda p: vae_lib.normalize(vae.apply({"params": p}, x, method="encode")))
+    z = np.asarray(encode(fitted)).reshape(-1, cfg.z_dim)
     assert np.all(np.abs(z.mean(0)) < 0.6) and np.all((z.std(0) > 0.4) & (z.std(0) < 2.5)), (z.mean(0), z.std(0))
+    reconstruct = jax.jit(lambda p: vae.apply({"params": p}, x))
 
     def foreground_error(params):
-        err = np.square(np.asarray(vae.apply({"params": params}, x))[:, 0] - np.asarray(x)[:, 0]).mean(-1)
+        err = np.square(np.asarray(reconstruct(params))[:, 0] - np.asarray(x)[:, 0]).mean(-1)
         return float(err[masks].mean())
 
     fitted_err, random_err = foreground_error(fitted), foreground_error(random)
