@@ -3,7 +3,7 @@ from NVIDIA's (no VAE weights can be downloaded here, and a randomly initialised
 scene: a linear probe finds the objects' tokens in 14-18 % of held-out scenes from its latents, 52 % from
 the pixels).
 
-    python -m agra_jax.toyworld.fit_vae --out=agra_jax/toyworld/assets/micro_vae --steps=4800
+    python -m agra_jax.toyworld.fit_vae --out=agra_jax/toyworld/assets/micro_vae --steps=2400
 
 Training clips: expert rollouts of the ``id`` split (TRAIN textures only, data seed ``--seed``, which the
 evaluation never uses), ``--frames`` consecutive frames at random crops of ``--crop`` pixels (the VAE is
@@ -136,7 +136,7 @@ def standardize(cfg: vae_lib.VAEConfig, params: dict, clips: np.ndarray) -> dict
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True, help="to-jax weights directory to write")
-    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--steps", type=int, default=2400)  # the shipped asset's
     p.add_argument("--episodes", type=int, default=64)
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--batch", type=int, default=8)
