@@ -58,8 +58,9 @@ def test_shipped_micro_vae_keeps_the_scene():
     fitted = vae_params(_config(MICRO_VAE), cfg)
     random = vae_params(_config(""), cfg)
     env = ToyWorldEnv("id", seed=1000)
-    frames = np.stack([env.reset(ep)["image"] for ep in range(6)])  # 6 scenes, one frame each
-    masks = np.stack([FOREGROUND[env.reset(ep)["class_map"]] for ep in range(6)])
+    first = [env.reset(ep) for ep in range(6)]  # 6 scenes, one frame each
+    frames = np.stack([obs["image"] for obs in first])
+    masks = FOREGROUND[np.stack([obs["class_map"] for obs in first])]
     x = jnp.asarray(frames[:, None], jnp.float32) / 127.5 - 1.0
     vae = vae_lib.WanVAE(cfg)
     encode = jax.jit(lambda p: vae_lib.normalize(vae.apply({"params": p}, x, method="encode")))

@@ -135,7 +135,7 @@ def standardize(cfg: vae_lib.VAEConfig, params: dict, clips: np.ndarray) -> dict
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", required=True, help="to-jax weights directory to write")
+    p.add_argument("--out", required=True, help="diffusers AutoencoderKLWan directory to write")
     p.add_argument("--steps", type=int, default=2400)  # the shipped asset's
     p.add_argument("--episodes", type=int, default=64)
     p.add_argument("--seed", type=int, default=7)
@@ -144,12 +144,12 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     t0 = time.time()
     episodes = expert_clips(args.episodes, args.seed, 64, 96)
-    cfg = vae_lib.vae_config(args.preset)
+    cfg = vae_lib.vae_config(args.preset, dtype="float32", param_dtype="float32")
     params, history = fit(cfg, episodes, steps=args.steps, batch=args.batch, seed=args.seed, log_every=100)
     rng = np.random.default_rng(args.seed)
     clips = np.stack([f[s : s + 5] for f, _ in episodes if len(f) >= 5 for s in rng.integers(0, len(f) - 4, 4)])
     params = standardize(cfg, jax.device_get(params), clips)
-    export_vae(params, cfg.replace(dtype="float32", param_dtype="float32"), args.out)
+    export_vae(params, cfg, args.out)
     first, last = float(np.mean(history[:20])), float(np.mean(history[-20:]))
     with open(os.path.join(args.out, "fit.json"), "w") as fh:
         json.dump({"args": vars(args), "weighted_loss": [first, last], "seconds": time.time() - t0}, fh, indent=2)
