@@ -9,6 +9,7 @@ Args after ``:``: ``variant`` (paper variant), ``target`` (segmentation | dinov2
 
 from agra_jax.config_defaults import base_config, parse_arg
 from agra_jax.toyworld.fit_vae import MICRO_VAE
+from agra_jax.toyworld.pretrain_video import MICRO_COSMOS
 
 
 def get_config(arg: str | None = None):
@@ -28,6 +29,8 @@ def get_config(arg: str | None = None):
     c.model.lambda_agra = 0.1
     c.vae.preset = "micro"
     c.init.vae = MICRO_VAE  # fitted to toy-world clips (agra_jax.toyworld.fit_vae), as a real run starts from Wan's
+    # pretrained on toy-world video (agra_jax.toyworld.pretrain_video), as a real run starts from Cosmos-Predict2.5
+    c.init.video_dit = MICRO_COSMOS
     c.vae.dtype = "float32"
     c.target.kind = args.get("target", "segmentation")
     c.target.size = "tiny"
@@ -38,7 +41,7 @@ def get_config(arg: str | None = None):
     c.text.dim = 48  # the tiny video DiT's text_in_dim
     c.data.sources = [{"name": "toyworld", "format": "lerobot", "path": "{workdir}/data/toyworld_id"}]
     c.data.num_frames = 5
-    c.data.frame_stride = 1
+    c.data.frame_stride = 4  # the 4 future frames span the 16-step action chunk (the paper's pairing rule)
     c.data.action_horizon = 16
     c.data.image_size = (64, 96)
     c.data.stats_path = "{workdir}/stats.json"

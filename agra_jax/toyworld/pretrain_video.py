@@ -1,0 +1,104 @@
+"""Pretrain the demo's tiny video DiT on toy-world video, so the demo starts from a pretrained world model as a
+real run starts from Cosmos-Predict2.5-2B (no Cosmos weights can be downloaded here, and none has the ``toy``
+preset's width).
+
+    python -m agra_jax.toyworld.pretrain_video --out=agra_jax/toyworld/assets/micro_cosmos --steps=2400
+
+It runs the two commands a user would: ``agra_jax.train`` on ``configs/demo.py:variant=wam`` with
+``train.stage=video_only`` (the video flow-matching loss alone: the future latent frame predicted from the clean
+first one and the instruction; the action DiT is not trained), on expert data of its own (``--data_seed``; the
+demo trains on data seed 0 and evaluates on 1000 and up), then ``agra_jax.convert to-torch`` on the last
+checkpoint. ``--out`` receives that export's ``video_dit`` directory (a diffusers ``CosmosTransformer3DModel``:
+``config.json`` + ``diffusion_pytorch_model.safetensors``, fp32), which ``init.video_dit`` and diffusers both
+read, and ``pretrain.json`` (the command, the data and the video-loss curve). The demo's default
+``init.video_dit`` is the one shipped in ``agra_jax/toyworld/assets/micro_cosmos`` (:data:`MICRO_COSMOS`),
+written by the command above; the writing needs torch (``pip install -e ".[test]"``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+
+MICRO_COSMOS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "micro_cosmos")
+
+
+def train_command(config: str, workdir: str, steps: int, episodes: int, data_seed: int, seed: int) -> list[str]:
+    """The ``agra_jax.train`` command line of the pretraining run."""
+    return [
+        sys.executable,
+        "-m",
+        "agra_jax.train",
+        f"--config={config}:variant=wam",
+        f"--workdir={workdir}",
+        "--config.train.stage=video_only",
+        "--config.init.video_dit=",  # from scratch, not from the shipped asset
+        f"--config.train.num_steps={steps}",
+        f"--config.train.checkpoint_every={steps}",
+        f"--config.train.seed={seed}",
+        f"--config.toyworld.data_seed={data_seed}",
+        f"--config.toyworld.episodes={episodes}",
+        "--config.toyworld.eval_episodes=0",  # nothing to evaluate: the action DiT is untrained
+    ]
+
+
+def run_record(workdir: str) -> dict:
+    """``{"loss_video": [[step, loss], ...], "step_time_s": median}`` from the run's ``metrics.jsonl``."""
+    with open(os.path.join(workdir, "metrics.jsonl")) as fh:
+        records = [json.loads(line) for line in fh if line.strip()]
+    times = [r["step_time_s"] for r in records if "step_time_s" in r]
+    return {
+        "loss_video": [[r["step"], round(float(r["loss_video"]), 4)] for r in records if "loss_video" in r],
+        "step_time_s": round(float(sorted(times)[len(times) // 2]), 4) if times else None,
+    }
+
+
+def pretrain(out: str, *, config: str, steps: int, episodes: int, data_seed: int, seed: int, workdir: str) -> str:
+    """Run the pretraining and the export (see the module docstring); returns ``out``."""
+    command = train_command(config, workdir, steps, episodes, data_seed, seed)
+    subprocess.run(command, check=True)
+    export_dir = os.path.join(workdir, "export")
+    checkpoint = os.path.join(workdir, "checkpoints", str(steps))
+    subprocess.run(
+        [sys.executable, "-m", "agra_jax.convert", "to-torch", f"--checkpoint={checkpoint}", f"--out={export_dir}"],
+        check=True,
+    )
+    if os.path.exists(out):
+        shutil.rmtree(out)
+    shutil.copytree(os.path.join(export_dir, "video_dit"), out)
+    record = {
+        "command": command[1:],
+        "steps": steps,
+        "episodes": episodes,
+        "data_seed": data_seed,
+        "seed": seed,
+        **run_record(workdir),
+    }
+    with open(os.path.join(out, "pretrain.json"), "w") as fh:
+        json.dump(record, fh, indent=1)
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default=MICRO_COSMOS, help="diffusers CosmosTransformer3DModel directory to write")
+    p.add_argument("--config", default="configs/demo.py", help="the demo config file (run from the repo root)")
+    p.add_argument("--steps", type=int, default=2400)
+    p.add_argument("--episodes", type=int, default=400, help="expert episodes of the id split")
+    p.add_argument("--data_seed", type=int, default=7, help="toy-world data seed (the demo trains on 0)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workdir", default="", help="where the run lives (default: a temporary directory)")
+    args = p.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        workdir = args.workdir or tmp
+        kwargs = dict(config=args.config, steps=args.steps, episodes=args.episodes, data_seed=args.data_seed)
+        print(pretrain(args.out, seed=args.seed, workdir=workdir, **kwargs))
+
+
+if __name__ == "__main__":
+    main()

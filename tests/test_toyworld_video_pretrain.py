@@ -1,0 +1,114 @@
+"""The toy world's pretrained video DiT (the demo's ``init.video_dit``): the shipped asset loads through the same
+path as Cosmos weights and through diffusers, and it predicts held-out toy-world futures far better than a random
+initialisation; the pretraining command only names fields the demo config has."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import pytest
+
+from agra_jax import flow, losses
+from agra_jax.models import vae as vae_lib
+from agra_jax.models.video_dit import VideoDiT
+from agra_jax.models.wam import condition_mask, frame_sigma, init_wam
+from agra_jax.models.wam_config import wam_config
+from agra_jax.toyworld.env import ToyWorldEnv
+from agra_jax.toyworld.expert import expert_episode
+from agra_jax.toyworld.fit_vae import MICRO_VAE
+from agra_jax.toyworld.pretrain_video import MICRO_COSMOS, train_command
+from agra_jax.training.frozen import _check_same_architecture, _load_weights, vae_params
+from agra_jax.training.text import hashed_text_table
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SIGMAS = (0.3, 0.6, 0.9)
+
+
+def _demo_config(arg: str = "variant=wam") -> ml_collections.ConfigDict:
+    spec = importlib.util.spec_from_file_location("demo_config", os.path.join(ROOT, "configs", "demo.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.get_config(arg)
+
+
+def _held_out_clips(config, clips: int = 8):
+    """Normalised latents ``[N, 2, h, w, C]`` of expert windows (5 frames, the demo's stride) from evaluation
+    scenes and their instructions' text rows."""
+    d = config.data
+    env = ToyWorldEnv("id", seed=1000, height=d.image_size[0], width=d.image_size[1])
+    videos, texts = [], []
+    for ep in range(clips):
+        observations, _, _ = expert_episode(env, ep, noise=0.1, seed=1000)
+        frames = np.stack([o["image"] for o in observations])
+        idx = np.minimum(np.arange(d.num_frames) * d.frame_stride, len(frames) - 1)
+        videos.append(frames[idx])
+        texts.append(observations[0]["instruction"])
+    vae_cfg = vae_lib.vae_config("micro", dtype="float32", param_dtype="float32")
+    vae_config = ml_collections.ConfigDict({"init": {"vae": MICRO_VAE}, "vae": {"dtype": "float32"}})
+    vae_config.train = {"seed": 0}
+    vae = vae_lib.WanVAE(vae_cfg)
+    latents = vae_lib.normalize(
+        jax.jit(lambda p, x: vae.apply({"params": p}, x, method="encode"))(
+            vae_params(vae_config, vae_cfg), vae_lib.pixels_to_unit(jnp.asarray(np.stack(videos)))
+        )
+    )
+    return latents, jnp.asarray(hashed_text_table(texts, config.text.max_tokens, config.text.dim))
+
+
+def test_shipped_micro_cosmos_predicts_toy_world_video():
+    with open(os.path.join(MICRO_COSMOS, "pretrain.json")) as fh:
+        record = json.load(fh)
+    assert record["steps"] > 0 and record["data_seed"] != 0  # never the demo's training data (seed 0)
+    config = _demo_config()
+    wam = wam_config("toy")
+    cfg, pretrained = _load_weights("cosmos", MICRO_COSMOS)  # what init.video_dit does
+    _check_same_architecture("init.video_dit", cfg, wam.video, MICRO_COSMOS)
+    random = init_wam(wam, jax.random.PRNGKey(0))[1]["video_dit"]
+    assert jax.tree_util.tree_structure(random) == jax.tree_util.tree_structure(pretrained)
+
+    x0, text = _held_out_clips(config)
+    b, t = x0.shape[:2]
+    cond = condition_mask(wam, b, t)
+    eps = jax.random.normal(jax.random.PRNGKey(1), x0.shape)
+    video = VideoDiT(wam.video)
+
+    @jax.jit
+    def loss(params, text):
+        total = 0.0
+        for s in SIGMAS:
+            sigma = jnp.full((b,), s)
+            x_t = jnp.where(cond.astype(bool)[:, :, None, None, None], x0, flow.interpolate(x0, eps, sigma))
+            velocity = video.apply({"params": params}, x_t, frame_sigma(wam, sigma, cond), text, condition_mask=cond)
+            total += losses.video_flow_loss(velocity, x0, eps, cond)
+        return total / len(SIGMAS)
+
+    ours, theirs = float(loss(pretrained, text)), float(loss(random, text))
+    assert ours < 0.5 * theirs, (ours, theirs)
+
+
+def test_shipped_micro_cosmos_loads_in_diffusers():
+    diffusers = pytest.importorskip("diffusers")
+    model, info = diffusers.CosmosTransformer3DModel.from_pretrained(MICRO_COSMOS, output_loading_info=True)
+    assert not any(info[k] for k in ("missing_keys", "unexpected_keys", "mismatched_keys")), info
+    ours = _load_weights("cosmos", MICRO_COSMOS)[1]
+    assert sum(p.numel() for p in model.parameters()) == sum(x.size for x in jax.tree_util.tree_leaves(ours))
+
+
+def test_pretrain_command_sets_demo_config_fields():
+    """Every ``--config.a.b=value`` of the pretraining command names a field of ``configs/demo.py``."""
+    config = _demo_config()
+    command = train_command("configs/demo.py", "/tmp/w", steps=3, episodes=2, data_seed=7, seed=0)
+    overrides = [a[len("--config.") :].split("=", 1) for a in command if a.startswith("--config.")]
+    assert {k for k, _ in overrides} >= {"train.stage", "init.video_dit", "toyworld.data_seed"}
+    for key, _ in overrides:
+        node = config
+        for part in key.split("."):
+            assert part in node, f"{key}: configs/demo.py has no field {part!r}"
+            node = node[part]
+    assert config.init.video_dit == MICRO_COSMOS  # the demo starts from the shipped asset
