@@ -19,6 +19,7 @@ from agra_jax.models import vae as vae_lib
 from agra_jax.models.video_dit import VideoDiT
 from agra_jax.models.wam import condition_mask, frame_sigma, init_wam
 from agra_jax.models.wam_config import wam_config
+from agra_jax.toyworld import pretrain_video
 from agra_jax.toyworld.env import ToyWorldEnv
 from agra_jax.toyworld.expert import expert_episode
 from agra_jax.toyworld.fit_vae import MICRO_VAE
@@ -112,3 +113,24 @@ def test_pretrain_command_sets_demo_config_fields():
             assert part in node, f"{key}: configs/demo.py has no field {part!r}"
             node = node[part]
     assert config.init.video_dit == MICRO_COSMOS  # the demo starts from the shipped asset
+
+
+@pytest.mark.slow  # two subprocesses: a 2-step video_only run (compile) and the export
+def test_pretrain_writes_a_video_dit_the_demo_loads(tmp_path, monkeypatch):
+    """The tool end to end at 2 steps: train (video_only), export, provenance; the result loads as
+    ``init.video_dit`` with the demo's architecture."""
+    monkeypatch.setenv("XLA_FLAGS", "")  # the subprocesses run on one CPU device, not the suite's 8 fake ones
+    cache = os.path.abspath(os.environ.get("AGRA_TEST_XLA_CACHE", str(tmp_path / "xla")))
+    out = str(tmp_path / "micro_cosmos")
+    extra = ["--config.train.fast_compile=True", "--config.train.batch_size=2", "--config.train.tensorboard=False"]
+    extra.append(f"--config.train.compilation_cache={cache}")
+    kwargs = dict(steps=2, episodes=2, data_seed=7, seed=0, workdir=str(tmp_path / "run"), extra=extra)
+    assert pretrain_video.pretrain(out, config=os.path.join(ROOT, "configs", "demo.py"), **kwargs) == out
+    with open(os.path.join(out, "pretrain.json")) as fh:
+        record = json.load(fh)
+    assert record["steps"] == 2 and record["data_seed"] == 7 and record["loss_video"][-1][0] == 2
+    assert "--config.train.stage=video_only" in record["command"]
+    cfg, params = _load_weights("cosmos", out)
+    _check_same_architecture("init.video_dit", cfg, wam_config("toy").video, out)
+    shipped = _load_weights("cosmos", MICRO_COSMOS)[1]
+    assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(shipped)

@@ -24,12 +24,15 @@ import shutil
 import subprocess
 import sys
 import tempfile
+from collections.abc import Sequence
 
 MICRO_COSMOS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "micro_cosmos")
 
 
-def train_command(config: str, workdir: str, steps: int, episodes: int, data_seed: int, seed: int) -> list[str]:
-    """The ``agra_jax.train`` command line of the pretraining run."""
+def train_command(
+    config: str, workdir: str, steps: int, episodes: int, data_seed: int, seed: int, extra: Sequence[str] = ()
+) -> list[str]:
+    """The ``agra_jax.train`` command line of the pretraining run; ``extra``: more ``--config.a.b=value`` flags."""
     return [
         sys.executable,
         "-m",
@@ -44,6 +47,7 @@ def train_command(config: str, workdir: str, steps: int, episodes: int, data_see
         f"--config.toyworld.data_seed={data_seed}",
         f"--config.toyworld.episodes={episodes}",
         "--config.toyworld.eval_episodes=0",  # nothing to evaluate: the action DiT is untrained
+        *extra,
     ]
 
 
@@ -58,9 +62,20 @@ def run_record(workdir: str) -> dict:
     }
 
 
-def pretrain(out: str, *, config: str, steps: int, episodes: int, data_seed: int, seed: int, workdir: str) -> str:
-    """Run the pretraining and the export (see the module docstring); returns ``out``."""
-    command = train_command(config, workdir, steps, episodes, data_seed, seed)
+def pretrain(
+    out: str,
+    *,
+    config: str,
+    steps: int,
+    episodes: int,
+    data_seed: int,
+    seed: int,
+    workdir: str,
+    extra: Sequence[str] = (),
+) -> str:
+    """Run the pretraining and the export (see the module docstring); returns ``out``. A ``workdir`` that holds
+    the finished run is resumed at its last step (nothing retrained) and only exported."""
+    command = train_command(config, workdir, steps, episodes, data_seed, seed, extra)
     subprocess.run(command, check=True)
     export_dir = os.path.join(workdir, "export")
     checkpoint = os.path.join(workdir, "checkpoints", str(steps))
@@ -93,11 +108,12 @@ def main() -> None:
     p.add_argument("--data_seed", type=int, default=7, help="toy-world data seed (the demo trains on 0)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workdir", default="", help="where the run lives (default: a temporary directory)")
+    p.add_argument("--set", action="append", default=[], metavar="--config.a.b=value", help="more config flags")
     args = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         workdir = args.workdir or tmp
         kwargs = dict(config=args.config, steps=args.steps, episodes=args.episodes, data_seed=args.data_seed)
-        print(pretrain(args.out, seed=args.seed, workdir=workdir, **kwargs))
+        print(pretrain(args.out, seed=args.seed, workdir=workdir, extra=args.set, **kwargs))
 
 
 if __name__ == "__main__":
