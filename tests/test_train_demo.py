@@ -191,7 +191,9 @@ def test_two_processes_equal_one_process(tmp_path):
     one, two = str(tmp_path / "one"), str(tmp_path / "two")
     # The parity-test widths: with the toy preset's width-64 params sharded fsdp=4, XLA:CPU (jax 0.10.2)
     # deadlocked in-process on 8 fake devices (ranks of one fsdp group entered two different collectives).
-    steps = ("--config.train.num_steps=2", "--config.mesh.fsdp=4", "--config.model.preset=tiny")
+    # (the shipped pretrained video DiT has the toy preset's widths, so the tiny model starts random)
+    tiny = ("--config.model.preset=tiny", "--config.init.video_dit=")
+    steps = ("--config.train.num_steps=2", "--config.mesh.fsdp=4", *tiny)
     proc = _cli(one, *steps, devices=8)
     assert proc.wait(timeout=900) == 0, _tail(proc)
     proc = _cli(two, *steps, nproc=2)

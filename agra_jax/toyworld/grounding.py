@@ -1,0 +1,142 @@
+"""Grounding probe: does a policy's video DiT mark the instructed object among the objects of the scene?
+
+    python -m agra_jax.toyworld.grounding --checkpoint=WORKDIR [--train_episodes=80 --test_episodes=30]
+
+On pre-grasp observations of expert episodes (the ``id`` split; training and held-out scenes from two seeds the
+demo never uses), the head's video pass (sigma = 1 on the future frames, as in ``sample_actions``) is tapped at
+every layer. Per observation the candidates are the condition-frame tokens that hold an object centre (scenes
+where two objects share a token are skipped). A linear score shared over tokens (ridge regression of "holds the
+instructed object", features standardised) is fitted on the training observations; the accuracy is how often
+its top candidate in a held-out observation is the instructed object. Chance = mean ``1 / candidates`` (~0.4);
+a model that ignores the instruction cannot beat it by much (appearance alone does not say which object is
+meant: every shape x colour is a target as often as a distractor).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from agra_jax.models import vae as vae_lib
+from agra_jax.models.video_dit import VideoDiT
+from agra_jax.models.wam import condition_mask, frame_sigma
+from agra_jax.toyworld.env import ToyWorldEnv
+from agra_jax.toyworld.expert import expert_episode
+from agra_jax.toyworld.world import WORLD_H, WORLD_W
+
+TRAIN_SEED, TEST_SEED = 11, 12  # expert scenes of the id split, disjoint from the demo's 0 and 1000+
+RIDGE = (1.0, 10.0, 100.0)
+
+
+def pre_grasp_observations(episodes: int, seed: int, every: int = 2) -> list[dict]:
+    """Every ``every``-th observation before the grasp of ``episodes`` expert episodes of the id split."""
+    env, out = ToyWorldEnv("id", seed), []
+    for ep in range(episodes):
+        observations, _, _ = expert_episode(env, ep, noise=0.1, seed=seed)
+        out += [o for o in observations[:-1:every] if o["privileged"]["held"] < 0]
+    return out
+
+
+def token_index(pos, grid_hw: tuple[int, int]) -> int:
+    """Row-major index of the token (of a ``grid_hw`` frame grid) that holds world position ``pos``."""
+    gh, gw = grid_hw
+    row = min(int(pos[1] / WORLD_H * gh), gh - 1)
+    return row * gw + min(int(pos[0] / WORLD_W * gw), gw - 1)
+
+
+def video_hidden(policy, observations: list[dict], batch: int = 32, seed: int = 0) -> dict[int, np.ndarray]:
+    """``{layer: [N, tokens of the condition frame, D]}`` of the head's video pass on ``observations``."""
+    cfg, vae = policy.cfg, vae_lib.WanVAE(policy.vae_cfg)
+    layers = tuple(range(cfg.video.num_layers))
+    _, h, w = policy.latent_grid
+    _, ph, pw = cfg.video.patch_size
+    per_frame = (h // ph) * (w // pw)
+
+    @jax.jit
+    def run(params, vae_params, text, image, noise):
+        pixels = vae_lib.pixels_to_unit(image[:, None])
+        latents = jnp.concatenate(
+            [vae_lib.normalize(vae.apply({"params": vae_params}, pixels, method="encode")), noise], 1
+        )
+        b, frames = latents.shape[:2]
+        cond = condition_mask(cfg, b, frames)
+        sigma = frame_sigma(cfg, jnp.ones((b,), jnp.float32), cond)
+        _, hidden = VideoDiT(cfg.video).apply(
+            {"params": params["video_dit"]}, latents, sigma, text, condition_mask=cond, taps=layers
+        )
+        return {k: v.reshape(b, -1, v.shape[-1])[:, :per_frame] for k, v in hidden.items()}
+
+    rng, out = np.random.default_rng(seed), {}
+    for i in range(0, len(observations), batch):
+        chunk = observations[i : i + batch]
+        image = np.stack([o["image"] for o in chunk])
+        text = policy.text_rows({"instruction": [o["instruction"] for o in chunk]})
+        noise = rng.standard_normal(policy.video_noise_shape(len(chunk))).astype(np.float32)
+        for layer, v in run(policy.params, policy.vae_params, text, image, noise).items():
+            out.setdefault(layer, []).append(np.asarray(v))
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def candidates(hidden: np.ndarray, observations: list[dict], grid_hw: tuple[int, int]):
+    """``(features [M, D], is_target [M], observation id [M])`` over the object tokens of each observation."""
+    x, y, group = [], [], []
+    for n, obs in enumerate(observations):
+        p = obs["privileged"]
+        target = token_index(p["target_pos"], grid_hw)
+        tokens = [token_index(q, grid_hw) for q in p["object_positions"]]
+        if len(set(tokens)) != len(tokens):
+            continue
+        for k in tokens:
+            x.append(hidden[n, k])
+            y.append(float(k == target))
+            group.append(n)
+    return np.asarray(x, np.float64), np.asarray(y), np.asarray(group)
+
+
+def pick_accuracy(train: tuple, test: tuple, ridge: float) -> tuple[float, float]:
+    """``(accuracy, chance)`` of the ridge score's top candidate per held-out observation (see the docstring)."""
+    (xtr, ytr, _), (xte, yte, gte) = train, test
+    mu, sd = xtr.mean(0), xtr.std(0) + 1e-6
+    a, b = (xtr - mu) / sd, (xte - mu) / sd
+    w = np.linalg.solve(a.T @ a + ridge * np.eye(a.shape[1]), a.T @ (ytr - ytr.mean()))
+    score, hits, chance = b @ w, [], []
+    for g in np.unique(gte):
+        m = gte == g
+        hits.append(yte[m][np.argmax(score[m])] == 1.0)
+        chance.append(1.0 / m.sum())
+    return float(np.mean(hits)), float(np.mean(chance))
+
+
+def probe(policy, train_episodes: int = 80, test_episodes: int = 30) -> dict:
+    """``{"accuracy": {layer: best over RIDGE}, "chance": float, "test_observations": int}``."""
+    _, h, w = policy.latent_grid
+    _, ph, pw = policy.cfg.video.patch_size
+    grid = (h // ph, w // pw)
+    tr, te = pre_grasp_observations(train_episodes, TRAIN_SEED), pre_grasp_observations(test_episodes, TEST_SEED)
+    htr, hte = video_hidden(policy, tr), video_hidden(policy, te)
+    accuracy, chance, n = {}, 0.0, 0
+    for layer in sorted(htr):
+        train, test = candidates(htr[layer], tr, grid), candidates(hte[layer], te, grid)
+        accuracy[layer], chance = max(pick_accuracy(train, test, r) for r in RIDGE)
+        n = len(np.unique(test[2]))
+    return {"accuracy": accuracy, "chance": chance, "test_observations": n}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True, help="a toy-world training checkpoint (step dir or workdir)")
+    p.add_argument("--train_episodes", type=int, default=80)
+    p.add_argument("--test_episodes", type=int, default=30)
+    args = p.parse_args()
+    from agra_jax.policy import load_policy
+
+    report = probe(load_policy(args.checkpoint), args.train_episodes, args.test_episodes)
+    print(json.dumps(report))
+
+
+if __name__ == "__main__":
+    main()
