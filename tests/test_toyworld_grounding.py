@@ -34,7 +34,7 @@ def test_token_index_row_major():
 
 def test_probe_runs_on_the_demo_checkpoint(demo_checkpoint):
     policy = demo_policy(demo_checkpoint)
-    report = grounding.probe(policy, train_episodes=6, test_episodes=3)
+    report = grounding.probe(policy, train_scenes=12, test_scenes=6)
     assert sorted(report["accuracy"]) == list(range(policy.cfg.video.num_layers))
     assert all(0.0 <= a <= 1.0 for a in report["accuracy"].values())
     assert 0.2 < report["chance"] < 0.6 and report["test_observations"] > 0

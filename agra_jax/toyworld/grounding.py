@@ -1,9 +1,10 @@
 """Grounding probe: does a policy's video DiT mark the instructed object among the objects of the scene?
 
-    python -m agra_jax.toyworld.grounding --checkpoint=WORKDIR [--train_episodes=80 --test_episodes=30]
+    python -m agra_jax.toyworld.grounding --checkpoint=WORKDIR [--train_scenes=400 --test_scenes=150]
 
-On pre-grasp observations of expert episodes (the ``id`` split; training and held-out scenes from two seeds the
-demo never uses), the head's video pass (sigma = 1 on the future frames, as in ``sample_actions``) is tapped at
+On the first observation of ``id``-split scenes (the hand in its home strip, away from every object, so its
+position says nothing about the target; training and held-out scenes from two seeds the demo never uses), the
+head's video pass (sigma = 1 on the future frames, as in ``sample_actions``) is tapped at
 every layer. Per observation the candidates are the condition-frame tokens that hold an object centre (scenes
 where two objects share a token are skipped). A linear score shared over tokens (ridge regression of "holds the
 instructed object", features standardised) is fitted on the training observations; the accuracy is how often
@@ -25,20 +26,16 @@ from agra_jax.models import vae as vae_lib
 from agra_jax.models.video_dit import VideoDiT
 from agra_jax.models.wam import condition_mask, frame_sigma
 from agra_jax.toyworld.env import ToyWorldEnv
-from agra_jax.toyworld.expert import expert_episode
 from agra_jax.toyworld.world import WORLD_H, WORLD_W
 
-TRAIN_SEED, TEST_SEED = 11, 12  # expert scenes of the id split, disjoint from the demo's 0 and 1000+
+TRAIN_SEED, TEST_SEED = 11, 12  # scenes of the id split, disjoint from the demo's 0 and 1000+
 RIDGE = (1.0, 10.0, 100.0)
 
 
-def pre_grasp_observations(episodes: int, seed: int, every: int = 2) -> list[dict]:
-    """Every ``every``-th observation before the grasp of ``episodes`` expert episodes of the id split."""
-    env, out = ToyWorldEnv("id", seed), []
-    for ep in range(episodes):
-        observations, _, _ = expert_episode(env, ep, noise=0.1, seed=seed)
-        out += [o for o in observations[:-1:every] if o["privileged"]["held"] < 0]
-    return out
+def first_observations(scenes: int, seed: int) -> list[dict]:
+    """The reset observation of ``scenes`` scenes of the id split under data seed ``seed``."""
+    env = ToyWorldEnv("id", seed)
+    return [env.reset(ep) for ep in range(scenes)]
 
 
 def token_index(pos, grid_hw: tuple[int, int]) -> int:
@@ -111,12 +108,12 @@ def pick_accuracy(train: tuple, test: tuple, ridge: float) -> tuple[float, float
     return float(np.mean(hits)), float(np.mean(chance))
 
 
-def probe(policy, train_episodes: int = 80, test_episodes: int = 30) -> dict:
+def probe(policy, train_scenes: int = 400, test_scenes: int = 150) -> dict:
     """``{"accuracy": {layer: best over RIDGE}, "chance": float, "test_observations": int}``."""
     _, h, w = policy.latent_grid
     _, ph, pw = policy.cfg.video.patch_size
     grid = (h // ph, w // pw)
-    tr, te = pre_grasp_observations(train_episodes, TRAIN_SEED), pre_grasp_observations(test_episodes, TEST_SEED)
+    tr, te = first_observations(train_scenes, TRAIN_SEED), first_observations(test_scenes, TEST_SEED)
     htr, hte = video_hidden(policy, tr), video_hidden(policy, te)
     accuracy, chance, n = {}, 0.0, 0
     for layer in sorted(htr):
@@ -129,12 +126,12 @@ def probe(policy, train_episodes: int = 80, test_episodes: int = 30) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", required=True, help="a toy-world training checkpoint (step dir or workdir)")
-    p.add_argument("--train_episodes", type=int, default=80)
-    p.add_argument("--test_episodes", type=int, default=30)
+    p.add_argument("--train_scenes", type=int, default=400)
+    p.add_argument("--test_scenes", type=int, default=150)
     args = p.parse_args()
     from agra_jax.policy import load_policy
 
-    report = probe(load_policy(args.checkpoint), args.train_episodes, args.test_episodes)
+    report = probe(load_policy(args.checkpoint), args.train_scenes, args.test_scenes)
     print(json.dumps(report))
 
 
