@@ -5,6 +5,8 @@ evaluates closed loop per split and writes rollout PNGs.
     python -m agra_jax.train --config=configs/demo.py --workdir=/tmp/agra_demo
     python -m agra_jax.train --config=configs/demo.py:variant=wam --workdir=/tmp/agra_demo_wam
 Args after ``:``: ``variant`` (paper variant), ``target`` (segmentation | dinov2: random-init tiny DINOv2).
+The video DiT starts from the shipped toy-world pretraining (``init.video_dit``, the ``toy`` preset's widths);
+with another ``model.preset`` pass ``--config.init.video_dit=`` to start it random.
 """
 
 from agra_jax.config_defaults import base_config, parse_arg
