@@ -33,16 +33,30 @@ def rng():
     return np.random.default_rng(0)
 
 
-def demo_config(**train):
-    """The CPU demo config shrunk for tests (few episodes and steps)."""
+def config_file(name: str, arg: str = ""):
+    """``configs/<name>.py``'s ``get_config(arg)`` (the file the CLI's ``--config`` loads)."""
     import importlib.util
     import pathlib
 
-    path = pathlib.Path(__file__).resolve().parents[1] / "configs" / "demo.py"
-    spec = importlib.util.spec_from_file_location("demo_config", path)
+    path = pathlib.Path(__file__).resolve().parents[1] / "configs" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"cfg_{name}", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    cfg = module.get_config("")
+    return module.get_config(arg)
+
+
+def vae_init_config(vae_path: str):
+    """The config fields ``training.frozen.vae_params`` reads: ``init.vae`` (``""``: random init), fp32."""
+    import ml_collections
+
+    config = ml_collections.ConfigDict({"init": {"vae": vae_path}, "vae": {"dtype": "float32"}})
+    config.train = {"seed": 0}
+    return config
+
+
+def demo_config(**train):
+    """The CPU demo config shrunk for tests (few episodes and steps)."""
+    cfg = config_file("demo")
     cfg.toyworld.episodes = 6
     cfg.toyworld.eval_episodes = 1
     cfg.train.num_steps = 4

@@ -8,9 +8,8 @@ import os
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
-from conftest import rel_err
+from conftest import rel_err, vae_init_config
 
 from agra_jax.convert.export import export_vae
 from agra_jax.models import vae as vae_lib
@@ -38,15 +37,9 @@ def test_fit_standardize_and_load(tmp_path):
     np.testing.assert_allclose(z.std(0), 1.0, rtol=1e-3)
 
     export_vae(std, cfg.replace(dtype="float32", param_dtype="float32"), str(tmp_path / "vae"))
-    loaded = vae_params(_config(str(tmp_path / "vae")), cfg)
+    loaded = vae_params(vae_init_config(str(tmp_path / "vae")), cfg)
     assert jax.tree_util.tree_structure(loaded) == jax.tree_util.tree_structure(std)
     np.testing.assert_array_equal(loaded["quant_conv"]["kernel"], std["quant_conv"]["kernel"])
-
-
-def _config(vae_path: str) -> ml_collections.ConfigDict:
-    config = ml_collections.ConfigDict({"init": {"vae": vae_path}, "vae": {"dtype": "float32"}})
-    config.train = {"seed": 0}
-    return config
 
 
 def test_shipped_micro_vae_keeps_the_scene():
@@ -55,8 +48,8 @@ def test_shipped_micro_vae_keeps_the_scene():
     with open(os.path.join(MICRO_VAE, "fit.json")) as fh:
         assert json.load(fh)["args"]["steps"] > 0
     cfg = vae_lib.vae_config("micro", dtype="float32", param_dtype="float32")
-    fitted = vae_params(_config(MICRO_VAE), cfg)
-    random = vae_params(_config(""), cfg)
+    fitted = vae_params(vae_init_config(MICRO_VAE), cfg)
+    random = vae_params(vae_init_config(""), cfg)
     env = ToyWorldEnv("id", seed=1000)
     first = [env.reset(ep) for ep in range(6)]  # 6 scenes, one frame each
     frames = np.stack([obs["image"] for obs in first])

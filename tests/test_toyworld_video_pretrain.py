@@ -4,15 +4,14 @@ initialisation; the pretraining command only names fields the demo config has.""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
 import pytest
+from conftest import config_file, vae_init_config
 
 from agra_jax import flow, losses
 from agra_jax.models import vae as vae_lib
@@ -31,11 +30,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SIGMAS = (0.3, 0.6, 0.9)
 
 
-def _demo_config(arg: str = "variant=wam") -> ml_collections.ConfigDict:
-    spec = importlib.util.spec_from_file_location("demo_config", os.path.join(ROOT, "configs", "demo.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.get_config(arg)
+def _demo_config():
+    return config_file("demo", "variant=wam")
 
 
 def _held_out_clips(config, clips: int = 8):
@@ -51,12 +47,10 @@ def _held_out_clips(config, clips: int = 8):
         videos.append(frames[idx])
         texts.append(observations[0]["instruction"])
     vae_cfg = vae_lib.vae_config("micro", dtype="float32", param_dtype="float32")
-    vae_config = ml_collections.ConfigDict({"init": {"vae": MICRO_VAE}, "vae": {"dtype": "float32"}})
-    vae_config.train = {"seed": 0}
     vae = vae_lib.WanVAE(vae_cfg)
     latents = vae_lib.normalize(
         jax.jit(lambda p, x: vae.apply({"params": p}, x, method="encode"))(
-            vae_params(vae_config, vae_cfg), vae_lib.pixels_to_unit(jnp.asarray(np.stack(videos)))
+            vae_params(vae_init_config(MICRO_VAE), vae_cfg), vae_lib.pixels_to_unit(jnp.asarray(np.stack(videos)))
         )
     )
     return latents, jnp.asarray(hashed_text_table(texts, config.text.max_tokens, config.text.dim))

@@ -18,13 +18,9 @@ from __future__ import annotations
 import argparse
 import json
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from agra_jax.models import vae as vae_lib
-from agra_jax.models.video_dit import VideoDiT
-from agra_jax.models.wam import condition_mask, frame_sigma
+from agra_jax.diagnostics.forward import Passes
 from agra_jax.toyworld.env import ToyWorldEnv
 from agra_jax.toyworld.world import WORLD_H, WORLD_W
 
@@ -45,36 +41,19 @@ def token_index(pos, grid_hw: tuple[int, int]) -> int:
     return row * gw + min(int(pos[0] / WORLD_W * gw), gw - 1)
 
 
-def video_hidden(policy, observations: list[dict], batch: int = 32, seed: int = 0) -> dict[int, np.ndarray]:
-    """``{layer: [N, tokens of the condition frame, D]}`` of the head's video pass on ``observations``."""
-    cfg, vae = policy.cfg, vae_lib.WanVAE(policy.vae_cfg)
-    layers = tuple(range(cfg.video.num_layers))
-    _, h, w = policy.latent_grid
-    _, ph, pw = cfg.video.patch_size
-    per_frame = (h // ph) * (w // pw)
-
-    @jax.jit
-    def run(params, vae_params, text, image, noise):
-        pixels = vae_lib.pixels_to_unit(image[:, None])
-        latents = jnp.concatenate(
-            [vae_lib.normalize(vae.apply({"params": vae_params}, pixels, method="encode")), noise], 1
-        )
-        b, frames = latents.shape[:2]
-        cond = condition_mask(cfg, b, frames)
-        sigma = frame_sigma(cfg, jnp.ones((b,), jnp.float32), cond)
-        _, hidden = VideoDiT(cfg.video).apply(
-            {"params": params["video_dit"]}, latents, sigma, text, condition_mask=cond, taps=layers
-        )
-        return {k: v.reshape(b, -1, v.shape[-1])[:, :per_frame] for k, v in hidden.items()}
-
+def video_hidden(passes: Passes, observations: list[dict], batch: int = 32, seed: int = 0) -> dict[int, np.ndarray]:
+    """``{layer: [N, gh gw, D]}``: the condition frame's tokens, row-major, of the head's video pass
+    (:meth:`Passes.tokens`) on ``observations``, every layer tapped."""
+    layers = tuple(range(passes.cfg.video.num_layers))
     rng, out = np.random.default_rng(seed), {}
     for i in range(0, len(observations), batch):
         chunk = observations[i : i + batch]
-        image = np.stack([o["image"] for o in chunk])
-        text = policy.text_rows({"instruction": [o["instruction"] for o in chunk]})
-        noise = rng.standard_normal(policy.video_noise_shape(len(chunk))).astype(np.float32)
-        for layer, v in run(policy.params, policy.vae_params, text, image, noise).items():
-            out.setdefault(layer, []).append(np.asarray(v))
+        text = passes.policy.text_rows({"instruction": [o["instruction"] for o in chunk]})
+        noise = rng.standard_normal(passes.policy.video_noise_shape(len(chunk))).astype(np.float32)
+        latents = passes.encode(np.stack([o["image"] for o in chunk]))
+        _, hidden = passes.tokens(latents, noise, text, extra_taps=layers)
+        for layer, v in hidden.items():  # [B, T', gh, gw, D]
+            out.setdefault(layer, []).append(np.asarray(v[:, 0]).reshape(len(chunk), -1, v.shape[-1]))
     return {k: np.concatenate(v) for k, v in out.items()}
 
 
@@ -83,13 +62,12 @@ def candidates(hidden: np.ndarray, observations: list[dict], grid_hw: tuple[int,
     x, y, group = [], [], []
     for n, obs in enumerate(observations):
         p = obs["privileged"]
-        target = token_index(p["target_pos"], grid_hw)
         tokens = [token_index(q, grid_hw) for q in p["object_positions"]]
         if len(set(tokens)) != len(tokens):
             continue
-        for k in tokens:
+        for j, k in enumerate(tokens):
             x.append(hidden[n, k])
-            y.append(float(k == target))
+            y.append(float(j == p["target_object"]))
             group.append(n)
     return np.asarray(x, np.float64), np.asarray(y), np.asarray(group)
 
@@ -110,11 +88,10 @@ def pick_accuracy(train: tuple, test: tuple, ridge: float) -> tuple[float, float
 
 def probe(policy, train_scenes: int = 400, test_scenes: int = 150) -> dict:
     """``{"accuracy": {layer: best over RIDGE}, "chance": float, "test_observations": int}``."""
-    _, h, w = policy.latent_grid
-    _, ph, pw = policy.cfg.video.patch_size
-    grid = (h // ph, w // pw)
+    passes = Passes(policy)
+    grid = passes.token_grid[1:]
     tr, te = first_observations(train_scenes, TRAIN_SEED), first_observations(test_scenes, TEST_SEED)
-    htr, hte = video_hidden(policy, tr), video_hidden(policy, te)
+    htr, hte = video_hidden(passes, tr), video_hidden(passes, te)
     accuracy, chance, n = {}, 0.0, 0
     for layer in sorted(htr):
         train, test = candidates(htr[layer], tr, grid), candidates(hte[layer], te, grid)
