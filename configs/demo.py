@@ -29,6 +29,9 @@ def get_config(arg: str | None = None):
     c.model.max_action_dim = 3
     c.model.num_embodiments = 2
     c.model.lambda_agra = 0.1
+    # 4 (tau, eps) draws per sample share one video pass: the head learns ~3x faster per step (goal oracle
+    # from entity tokens at 600 x 8: 17 % -> 52-78 % ID success with action_lr 3e-3; demo action loss 0.72 -> 0.53)
+    c.model.action_noise_repeats = 4
     c.vae.preset = "micro"
     c.init.vae = MICRO_VAE  # fitted to toy-world clips (agra_jax.toyworld.fit_vae), as a real run starts from Wan's
     # pretrained on toy-world video (agra_jax.toyworld.pretrain_video), as a real run starts from Cosmos-Predict2.5
@@ -55,7 +58,7 @@ def get_config(arg: str | None = None):
     c.train.checkpoint_every = 100
     c.train.keep_period = 0
     c.optim.video_lr = 1e-3
-    c.optim.action_lr = 1e-3
+    c.optim.action_lr = 3e-3
     c.optim.weight_decay_video = 0.0
     c.optim.weight_decay_action = 0.0
     c.mesh.fsdp = 1

@@ -32,9 +32,11 @@ from agra_jax.toyworld.splits import (
 from agra_jax.toyworld.world import (
     COLORS,
     CONTAINER_COLORS,
+    GRASP_RADIUS,
     INSTANCE_CONTAINER0,
     INSTANCE_OBJECT0,
     INSTANCE_ROBOT,
+    MAX_STEP,
     OBJECT_RADIUS,
     WORLD_H,
     WORLD_W,
@@ -48,6 +50,8 @@ def test_expert_succeeds_closed_loop_and_random_does_not(split):
     expert = rollout(ExpertPolicy(noise=0.1, seed=1), split, 40, seed=EVAL_SEED, horizon=60, keep_frames=False)
     assert expert.success_rate >= 0.95, (split, expert.success_rate, expert.lengths)
     assert expert.grasped[expert.success].all()  # success needs the instructed object carried there
+    assert (expert.reached_any >= expert.grasped_any).all() and (expert.grasped_any >= expert.grasped).all()
+    assert expert.reach_any_rate >= expert.grasp_any_rate >= expert.grasp_rate >= expert.success_rate
     assert expert.lengths[expert.success].max() <= 60
     rand = rollout(RandomPolicy(seed=1), split, 40, seed=EVAL_SEED, horizon=60, keep_frames=False)
     assert rand.success_rate <= 0.1, (split, rand.success_rate)
@@ -218,6 +222,7 @@ def test_env_api_and_chunked_policies(tmp_path):
     res = rollout(still, "semantic", [0, 1], seed=0, horizon=20)
     assert not res.success.any() and res.lengths.tolist() == [20, 20] and len(calls) == 6
     assert not res.grasped.any() and res.grasp_rate == 0.0
+    assert not res.grasped_any.any() and res.grasp_any_rate == 0.0
     assert res.frames[0].shape == (21, 64, 96, 3)
 
     good = rollout(ExpertPolicy(), "instance", 3, seed=0)
@@ -260,3 +265,25 @@ def test_image_reliance_tells_a_blind_policy_from_a_seeing_one():
     assert seeing["image_reliance"] > 1.0
     with pytest.raises(ValueError, match="2 episodes"):
         image_reliance(_FakePolicy(True), "id", episodes=1)
+
+
+def test_rollout_tells_a_wrong_grasp_from_a_miss():
+    """``grasped_any`` / ``reached_any``: a policy that picks a distractor reaches and grasps *an* object but
+    never the instructed one; one that stays home reaches nothing."""
+
+    def distractor(obs):
+        p = obs["privileged"]
+        other = next(i for i in range(len(p["object_positions"])) if i != p["target_object"])
+        gap = np.asarray(p["object_positions"][other]) - obs["state"][:2]
+        dist = np.linalg.norm(gap / MAX_STEP)
+        if dist > 0.2:
+            return np.array([*(gap / MAX_STEP / max(dist, 1.0)), 0.0], np.float32)
+        return np.array([0.0, 0.0, 1.0], np.float32)
+
+    wrong = rollout(distractor, "id", 4, seed=0, horizon=40, keep_frames=False)
+    assert wrong.reached_any.all() and wrong.grasped_any.all() and not wrong.grasped.any()
+    assert wrong.grasp_any_rate == 1.0 and wrong.grasp_rate == 0.0 and wrong.success_rate == 0.0
+    home = rollout(lambda obs: np.zeros(3, np.float32), "id", 8, seed=0, horizon=5, keep_frames=False)
+    near = [min(np.hypot(*np.subtract(o.pos, sc.hand_start)) for o in sc.objects) <= GRASP_RADIUS for sc in home.scenes]
+    assert home.reached_any.tolist() == near and 0 < sum(near) < 8  # a still hand reaches only what is under it
+    assert home.reach_any_rate == np.mean(near) and not home.grasped_any.any()

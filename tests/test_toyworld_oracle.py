@@ -6,9 +6,21 @@ import argparse
 
 import numpy as np
 import pytest
+from conftest import config_file
 
+from agra_jax.models import vae as vae_lib
+from agra_jax.models.wam_config import wam_config
 from agra_jax.toyworld.env import ToyWorldEnv
-from agra_jax.toyworld.goal_oracle import ENTITY_TOKENS, entity_tokens, expert_windows, parser, run, state_features
+from agra_jax.toyworld.goal_oracle import (
+    ENTITY_TOKENS,
+    entity_tokens,
+    expert_windows,
+    parser,
+    run,
+    snap_to_cell,
+    state_features,
+    video_token_cell,
+)
 
 
 def test_goal_features_switch_from_object_to_box():
@@ -58,6 +70,45 @@ def test_entity_tokens_type_and_place_every_entity():
 
 def test_entities_mode_trains_and_rolls_out():
     args = parser().parse_args(["--state=entities", "--episodes=2", "--steps=30", "--eval_episodes=1", "--execute=16"])
+    result, losses = run(args)
+    assert np.isfinite(losses).all() and np.mean(losses[-10:]) < np.mean(losses[:10])
+    assert len(result.success) == 1
+
+
+def test_grid_cell_snaps_entities_to_the_video_token_they_fall_in():
+    """``--grid_cell``: positions become the centre of their cell; the demo's token grid is 0.25 world units."""
+    config = config_file("demo")
+    latent = vae_lib.vae_config(config.vae.preset)
+    _, _, h, w, _ = latent.latent_shape((1, config.data.num_frames, *config.data.image_size, 3))
+    _, ph, pw = wam_config(config.model.preset).video.patch_size
+    assert video_token_cell((h // ph, w // pw)) == (0.25, 0.25)
+    np.testing.assert_allclose(snap_to_cell(np.array([0.01, 0.26]), 0.25), [0.125, 0.375])
+    np.testing.assert_allclose(snap_to_cell(np.array([0.7499, 0.5]), 0.25), [0.625, 0.625])
+
+    obs = ToyWorldEnv("id", 0).reset(3)
+    exact, snapped = entity_tokens(obs, "entities", 64), entity_tokens(obs, "entities", 64, grid_cell=0.25)
+    real = exact[:, :5].sum(1) > 0
+    np.testing.assert_array_equal(snapped[:, :5], exact[:, :5])  # types unchanged
+    pos = snapped[real, 5:7] + (0.75, 0.6)
+    np.testing.assert_allclose(np.mod(pos, 0.25), 0.125, atol=1e-6)  # every entity at a cell centre
+    assert np.abs(snapped[real, 5:7] - exact[real, 5:7]).max() <= 0.125 + 1e-6
+    assert not snapped[~real].any()
+
+
+def test_oracle_defaults_follow_the_demo_recipe():
+    """The oracle bounds the demo's head: its defaults are ``configs/demo.py``'s budget and head recipe."""
+    config, args = config_file("demo"), parser().parse_args([])
+    assert (args.steps, args.batch, args.episodes) == (
+        config.train.num_steps,
+        config.train.batch_size,
+        config.toyworld.episodes,
+    )
+    assert args.lr == config.optim.action_lr and args.repeats == config.model.action_noise_repeats
+    assert args.execute == config.toyworld.execute_steps and args.eval_seed == config.toyworld.eval_seed
+
+
+def test_noise_repeats_train_the_head():
+    args = parser().parse_args(["--episodes=2", "--steps=30", "--eval_episodes=1", "--execute=16", "--repeats=3"])
     result, losses = run(args)
     assert np.isfinite(losses).all() and np.mean(losses[-10:]) < np.mean(losses[:10])
     assert len(result.success) == 1

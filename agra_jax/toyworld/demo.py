@@ -96,13 +96,16 @@ def evaluate(
         report["splits"][split] = {
             "success": float(result.success_rate),
             "grasp": float(result.grasp_rate),
+            "grasp_any": float(result.grasp_any_rate),
+            "reach_any": float(result.reach_any_rate),
             **reliance,
             "grid": str(grid),
             "mean_length": float(np.mean(result.lengths)),
             "seconds": time.time() - t0,
         }
         print(
-            f"{split:10s} success {result.success_rate:.3f} (grasped the instructed object {result.grasp_rate:.3f},"
+            f"{split:10s} success {result.success_rate:.3f} (grasped the instructed object {result.grasp_rate:.3f}"
+            f" / any {result.grasp_any_rate:.3f}, reached an object {result.reach_any_rate:.3f},"
             f" image reliance {reliance['image_reliance']:.2f}) over {episodes} episodes  ({grid})"
         )
     with open(os.path.join(out_dir, "eval.json"), "w") as fh:

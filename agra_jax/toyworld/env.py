@@ -22,7 +22,15 @@ from PIL import Image, ImageDraw
 
 from agra_jax.toyworld.render import Frame, Renderer
 from agra_jax.toyworld.splits import sample_scene
-from agra_jax.toyworld.world import Scene, WorldError, WorldState, initial_state, is_success, step_state
+from agra_jax.toyworld.world import (
+    GRASP_RADIUS,
+    Scene,
+    WorldError,
+    WorldState,
+    initial_state,
+    is_success,
+    step_state,
+)
 
 DEFAULT_HORIZON = 60
 
@@ -87,17 +95,33 @@ class RolloutResult:
     success: np.ndarray  # bool [E]
     lengths: np.ndarray  # int [E], actions executed
     grasped: np.ndarray  # bool [E]: the instructed object was held at some step (partial progress)
+    # Failure decomposition (any object, instructed or not): localisation and motor skill apart from grounding.
+    reached_any: np.ndarray  # bool [E]: the hand centre came within GRASP_RADIUS of some object at some step
+    grasped_any: np.ndarray  # bool [E]: some object was held at some step
     frames: list[np.ndarray]  # per episode uint8 [lengths[e] + 1, H, W, 3]
     instructions: list[str]
     scenes: list[Scene]
 
     @property
     def success_rate(self) -> float:
-        return float(np.mean(self.success)) if len(self.success) else 0.0
+        return _rate(self.success)
 
     @property
     def grasp_rate(self) -> float:
-        return float(np.mean(self.grasped)) if len(self.grasped) else 0.0
+        return _rate(self.grasped)
+
+    @property
+    def reach_any_rate(self) -> float:
+        return _rate(self.reached_any)
+
+    @property
+    def grasp_any_rate(self) -> float:
+        return _rate(self.grasped_any)
+
+
+def _rate(flags: np.ndarray) -> float:
+    """The fraction of episodes flagged (0.0 for none)."""
+    return float(np.mean(flags)) if len(flags) else 0.0
 
 
 def rollout(
@@ -118,7 +142,7 @@ def rollout(
     env = ToyWorldEnv(split, seed, height, width, horizon)
     seeds = range(episodes) if isinstance(episodes, int) else list(episodes)
     n = len(seeds)
-    res = RolloutResult(np.zeros(n, bool), np.zeros(n, np.int64), np.zeros(n, bool), [], [], [])
+    res = RolloutResult(*(np.zeros(n, d) for d in (bool, np.int64, bool, bool, bool)), [], [], [])
     for e, ep in enumerate(seeds):
         obs = env.reset(int(ep))
         if hasattr(policy_fn, "reset"):
@@ -129,6 +153,9 @@ def rollout(
             for a in chunk.reshape(-1, chunk.shape[-1]):
                 obs, _, done, info = env.step(a)
                 res.grasped[e] |= info["held"] == env.scene.target_object
+                res.grasped_any[e] |= info["held"] >= 0
+                gap = np.linalg.norm(env.state.obj_pos - env.state.hand, axis=-1).min()
+                res.reached_any[e] |= gap <= GRASP_RADIUS
                 if keep_frames:
                     frames.append(obs["image"])
                 if done:

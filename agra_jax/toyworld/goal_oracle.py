@@ -5,6 +5,7 @@ budget, separating them from perception (reading the goal out of the video featu
     python -m agra_jax.toyworld.goal_oracle --steps=600 --state=goal    # state + goal position + offset
     python -m agra_jax.toyworld.goal_oracle --steps=600 --state=plain   # the state alone (lower bound)
     python -m agra_jax.toyworld.goal_oracle --steps=600 --state=entities  # the scene as guidance tokens
+    python -m agra_jax.toyworld.goal_oracle --state=entities --grid_cell=0.25  # positions known per video token
 
 ``goal`` state (float32 ``[8]``): the world state ``[4]``, the goal (instructed object while nothing is held,
 else the instructed box) and goal minus hand. Guidance: one zero token (the cross-attention reads nothing).
@@ -12,6 +13,10 @@ else the instructed box) and goal minus hand. Guidance: one zero token (the cros
 hand it over: one guidance token per entity (hand, instructed object, instructed box, other objects, other
 box; ``ENTITY_TOKENS`` rows, zero-padded), each a type one-hot and the centred world position, so the
 head must select the instructed entity and read its position as it must from video features.
+``--grid_cell=C`` snaps every entity position to the centre of its ``C x C`` world-unit cell: what a head can
+read from features that only say which video token holds an entity (the demo's token grid: 0.25, see
+:func:`video_token_cell`). Training follows the demo's head recipe (``configs/demo.py``: batch, steps, action
+lr, ``action_noise_repeats`` (tau, eps) draws per sample) at a constant learning rate.
 Actions and states are standardised with the training set's mean/std (real steps only); steps past an
 episode's end repeat its last action and are masked out of the loss, as in the data pipeline
 (``agra_jax.data.windows``); Euler sampling as in the policy.
@@ -33,6 +38,7 @@ from agra_jax.models.action_dit import ActionDiT
 from agra_jax.models.wam_config import wam_config
 from agra_jax.toyworld.env import RolloutResult, ToyWorldEnv, rollout
 from agra_jax.toyworld.expert import expert_episode
+from agra_jax.toyworld.world import WORLD_H, WORLD_W
 
 STATES = ("goal", "plain", "entities")
 ENTITY_TOKENS = 7  # hand + instructed object + instructed box + up to 3 other objects + 1 other box
@@ -51,9 +57,22 @@ def state_features(obs: dict, state: str) -> np.ndarray:
     return np.concatenate([s, goal, goal - s[:2]])
 
 
-def entity_tokens(obs: dict, state: str, width: int) -> np.ndarray:
+def video_token_cell(token_grid: tuple[int, int]) -> tuple[float, float]:
+    """World units ``(dx, dy)`` one video token covers when the camera's ``WORLD_W x WORLD_H`` view is cut
+    into ``token_grid = (rows, cols)`` tokens (image / VAE downsampling / patch size)."""
+    rows, cols = token_grid
+    return WORLD_W / cols, WORLD_H / rows
+
+
+def snap_to_cell(pos: np.ndarray, cell: float) -> np.ndarray:
+    """The centre of the ``cell``-sized grid square (world units, origin at 0) that holds ``pos``."""
+    return (np.floor(np.asarray(pos, np.float64) / cell) + 0.5) * cell
+
+
+def entity_tokens(obs: dict, state: str, width: int, grid_cell: float = 0.0) -> np.ndarray:
     """Guidance tokens ``[n, width]`` for ``obs``: one zero token unless ``state == "entities"`` (see the
-    module docstring); columns ``[type one-hot (5), x - 0.75, y - 0.6, 0...]``."""
+    module docstring); columns ``[type one-hot (5), x - 0.75, y - 0.6, 0...]``, positions snapped to
+    :func:`snap_to_cell` when ``grid_cell > 0``."""
     tokens = np.zeros((ENTITY_TOKENS if state == "entities" else 1, width), np.float32)
     if state != "entities":
         return tokens
@@ -65,11 +84,14 @@ def entity_tokens(obs: dict, state: str, width: int) -> np.ndarray:
     entities += [("box", q) for i, q in enumerate(p["container_positions"]) if i != box]
     for row, (kind, pos) in enumerate(entities):
         tokens[row, ENTITY_TYPES.index(kind)] = 1.0
-        tokens[row, len(ENTITY_TYPES) : len(ENTITY_TYPES) + 2] = np.asarray(pos) - (0.75, 0.6)
+        pos = snap_to_cell(pos, grid_cell) if grid_cell > 0 else np.asarray(pos)
+        tokens[row, len(ENTITY_TYPES) : len(ENTITY_TYPES) + 2] = pos - (0.75, 0.6)
     return tokens
 
 
-def expert_windows(split: str, episodes: int, seed: int, horizon: int, state: str, noise: float = 0.1):
+def expert_windows(
+    split: str, episodes: int, seed: int, horizon: int, state: str, noise: float = 0.1, grid_cell: float = 0.0
+):
     """``(states [N, Ds], guidance tokens [N, n, D], action chunks [N, horizon, 3], step mask [N, horizon])``
     from the expert's closed-loop episodes; past an episode's end the last action repeats with mask 0."""
     env, states, tokens, chunks, masks = ToyWorldEnv(split, seed), [], [], [], []
@@ -77,7 +99,7 @@ def expert_windows(split: str, episodes: int, seed: int, horizon: int, state: st
     for ep in range(episodes):
         observations, acts, _ = expert_episode(env, ep, noise, seed)
         feats = [state_features(obs, state) for obs in observations[:-1]]
-        toks = [entity_tokens(obs, state, width) for obs in observations[:-1]]
+        toks = [entity_tokens(obs, state, width, grid_cell) for obs in observations[:-1]]
         for t in range(len(acts)):
             steps = np.arange(t, t + horizon)
             states.append(feats[t])
@@ -97,6 +119,7 @@ class OracleHead:
     state_stats: tuple[np.ndarray, np.ndarray]
     action_stats: tuple[np.ndarray, np.ndarray]
     num_inference_steps: int
+    grid_cell: float = 0.0  # entity positions snapped to this cell (``entity_tokens``), in training and closed loop
 
     def _guidance(self, tokens: jax.Array) -> jax.Array:
         """``tokens [B, n, D]`` -> the head's guidance ``[num_blocks, B, n, D]`` (the same for every block)."""
@@ -120,7 +143,7 @@ class OracleHead:
 
         def act(obs: dict) -> np.ndarray:
             s = (state_features(obs, state) - smu) / ssd
-            tokens = entity_tokens(obs, state, c.cross_attention_dim)[None]
+            tokens = entity_tokens(obs, state, c.cross_attention_dim, self.grid_cell)[None]
             noise = rng.standard_normal((1, c.action_horizon, 3)).astype(np.float32)
             chunk = np.asarray(sample(self.params, jnp.asarray(s[None]), jnp.asarray(tokens), jnp.asarray(noise)))[0]
             return (chunk * asd + amu)[:execute]
@@ -137,10 +160,14 @@ def train_head(
     steps: int,
     batch: int,
     lr: float,
+    repeats: int = 1,
+    grid_cell: float = 0.0,
     seed: int = 0,
 ):
     """The demo (``toy`` preset) action DiT trained with the flow-matching loss of ``compute_loss``
-    (``losses.masked_mse`` over the real steps ``mask [N, K]``) on guidance ``tokens [N, n, D]``."""
+    (``losses.masked_mse`` over the real steps ``mask [N, K]``) on guidance ``tokens [N, n, D]``;
+    ``repeats`` (tau, eps) draws per sample (``WAMConfig.action_noise_repeats``: repeat r of sample i at row
+    ``r * batch + i``). ``grid_cell``: the snapping ``tokens`` were made with (kept for the closed loop)."""
     wam = wam_config("toy")
     cfg = wam.action.replace(max_state_dim=states.shape[1], max_action_dim=3, action_horizon=chunks.shape[1])
     dit = ActionDiT(cfg)
@@ -148,14 +175,15 @@ def train_head(
     real = chunks[mask]  # [n_real_steps, 3]
     amu, asd = real.mean(0), real.std(0) + 1e-6
     s_all, a_all = (states - smu) / ssd, (chunks - amu) / asd
-    head = OracleHead(dit, {}, (smu, ssd), (amu, asd), wam.num_inference_steps)
-    eid = jnp.zeros((batch,), jnp.int32)
+    head = OracleHead(dit, {}, (smu, ssd), (amu, asd), wam.num_inference_steps, grid_cell)
+    n = batch * repeats
+    eid = jnp.zeros((n,), jnp.int32)
     params = dit.init(
         jax.random.PRNGKey(seed),
-        head._guidance(jnp.asarray(tokens[:batch])),
-        jnp.asarray(s_all[:batch]),
-        jnp.asarray(a_all[:batch]),
-        jnp.ones((batch,)),
+        head._guidance(jnp.asarray(tokens[:1].repeat(n, 0))),
+        jnp.asarray(s_all[:1].repeat(n, 0)),
+        jnp.asarray(a_all[:1].repeat(n, 0)),
+        jnp.ones((n,)),
         eid,
     )["params"]
     tx = optax.adamw(lr, weight_decay=0.0)
@@ -163,8 +191,9 @@ def train_head(
 
     @jax.jit
     def step(params, opt, s, g, a, m, key):
+        s, g, a, m = (jnp.concatenate([x] * repeats) for x in (s, g, a, m))
         k_tau, k_eps = jax.random.split(key)
-        tau = flow.sample_action_tau(k_tau, batch, *wam.action_beta, wam.action_noise_s)
+        tau = flow.sample_action_tau(k_tau, n, *wam.action_beta, wam.action_noise_s)
         eps = jax.random.normal(k_eps, a.shape)
 
         def loss(p):
@@ -187,8 +216,16 @@ def train_head(
 
 
 def run(args: argparse.Namespace) -> tuple[RolloutResult, list[float]]:
-    windows = expert_windows(args.split, args.episodes, args.data_seed, args.horizon, args.state)
-    head, history = train_head(*windows, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed)
+    windows = expert_windows(args.split, args.episodes, args.data_seed, args.horizon, args.state, 0.1, args.grid_cell)
+    head, history = train_head(
+        *windows,
+        steps=args.steps,
+        batch=args.batch,
+        lr=args.lr,
+        repeats=args.repeats,
+        grid_cell=args.grid_cell,
+        seed=args.seed,
+    )
     policy = head.policy(args.state, args.execute, seed=args.seed)
     result = rollout(policy, args.split, args.eval_episodes, seed=args.eval_seed, keep_frames=False)
     return result, history
@@ -200,9 +237,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="id")
     p.add_argument("--episodes", type=int, default=200, help="expert training episodes (the demo's 200)")
     p.add_argument("--data_seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=600)
-    p.add_argument("--batch", type=int, default=8)
-    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--steps", type=int, default=600, help="(the demo's train.num_steps)")
+    p.add_argument("--batch", type=int, default=8, help="(the demo's train.batch_size)")
+    p.add_argument("--lr", type=float, default=3e-3, help="constant (the demo's optim.action_lr peak)")
+    p.add_argument("--repeats", type=int, default=4, help="(tau, eps) draws per sample (model.action_noise_repeats)")
+    p.add_argument("--grid_cell", type=float, default=0.0, help="entities: snap positions to cells this wide")
     p.add_argument("--horizon", type=int, default=16)
     p.add_argument("--execute", type=int, default=8)
     p.add_argument("--eval_episodes", type=int, default=20)
@@ -216,7 +255,8 @@ def main() -> None:
     t0 = time.time()
     result, history = run(args)
     print(
-        f"{args.state} state, {args.steps} steps: loss {np.mean(history[:20]):.3f} -> {np.mean(history[-20:]):.3f}; "
+        f"{args.state} state (grid cell {args.grid_cell}), {args.steps} x {args.batch} x {args.repeats} draws, "
+        f"lr {args.lr}: loss {np.mean(history[:20]):.3f} -> {np.mean(history[-20:]):.3f}; "
         f"{args.split} success {result.success_rate:.3f}, grasped {result.grasp_rate:.3f} over "
         f"{len(result.success)} episodes ({time.time() - t0:.0f} s)"
     )
