@@ -29,8 +29,8 @@ def get_config(arg: str | None = None):
     c.model.max_action_dim = 3
     c.model.num_embodiments = 2
     c.model.lambda_agra = 0.1
-    # 4 (tau, eps) draws per sample share one video pass: the head learns ~3x faster per step (goal oracle
-    # from entity tokens at 600 x 8: 17 % -> 52-78 % ID success with action_lr 3e-3; demo action loss 0.72 -> 0.53)
+    # 4 (tau, eps) draws per sample share one video pass; with action_lr 3e-3 the head learns ~3x faster per step
+    # (goal oracle from entity tokens at 600 x 8: 17.5 % -> 45-52.5 % ID success; demo action loss 0.72 -> 0.58)
     c.model.action_noise_repeats = 4
     c.vae.preset = "micro"
     c.init.vae = MICRO_VAE  # fitted to toy-world clips (agra_jax.toyworld.fit_vae), as a real run starts from Wan's

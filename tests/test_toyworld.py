@@ -269,7 +269,7 @@ def test_image_reliance_tells_a_blind_policy_from_a_seeing_one():
 
 def test_rollout_tells_a_wrong_grasp_from_a_miss():
     """``grasped_any`` / ``reached_any``: a policy that picks a distractor reaches and grasps *an* object but
-    never the instructed one; one that stays home reaches nothing."""
+    never the instructed one; a hand that stays put reaches only what lies under its start."""
 
     def distractor(obs):
         p = obs["privileged"]
