@@ -19,8 +19,8 @@ from agra_jax.toyworld.goal_oracle import (
     run,
     snap_to_cell,
     state_features,
-    video_token_cell,
 )
+from agra_jax.toyworld.world import video_token_cell
 
 
 def test_goal_features_switch_from_object_to_box():

@@ -15,8 +15,8 @@ box; ``ENTITY_TOKENS`` rows, zero-padded), each a type one-hot and the centred w
 head must select the instructed entity and read its position as it must from video features.
 ``--grid_cell=C`` snaps every entity position to the centre of its ``C x C`` world-unit cell: what a head can
 read from features that only say which video token holds an entity (the demo's token grid: 0.25, see
-:func:`video_token_cell`). Training follows the demo's head recipe (``configs/demo.py``: batch, steps, action
-lr, ``action_noise_repeats`` (tau, eps) draws per sample) at a constant learning rate.
+:func:`agra_jax.toyworld.world.video_token_cell`). Training follows the demo's head recipe (``configs/demo.py``:
+batch, steps, action lr, ``action_noise_repeats`` (tau, eps) draws per sample) at a constant learning rate.
 Actions and states are standardised with the training set's mean/std (real steps only); steps past an
 episode's end repeat its last action and are masked out of the loss, as in the data pipeline
 (``agra_jax.data.windows``); Euler sampling as in the policy.
@@ -38,7 +38,6 @@ from agra_jax.models.action_dit import ActionDiT
 from agra_jax.models.wam_config import wam_config
 from agra_jax.toyworld.env import RolloutResult, ToyWorldEnv, rollout
 from agra_jax.toyworld.expert import expert_episode
-from agra_jax.toyworld.world import WORLD_H, WORLD_W
 
 STATES = ("goal", "plain", "entities")
 ENTITY_TOKENS = 7  # hand + instructed object + instructed box + up to 3 other objects + 1 other box
@@ -55,13 +54,6 @@ def state_features(obs: dict, state: str) -> np.ndarray:
     p = obs["privileged"]
     goal = np.asarray(p["container_pos"] if p["held"] >= 0 else p["target_pos"], np.float32)
     return np.concatenate([s, goal, goal - s[:2]])
-
-
-def video_token_cell(token_grid: tuple[int, int]) -> tuple[float, float]:
-    """World units ``(dx, dy)`` one video token covers when the camera's ``WORLD_W x WORLD_H`` view is cut
-    into ``token_grid = (rows, cols)`` tokens (image / VAE downsampling / patch size)."""
-    rows, cols = token_grid
-    return WORLD_W / cols, WORLD_H / rows
 
 
 def snap_to_cell(pos: np.ndarray, cell: float) -> np.ndarray:
@@ -216,7 +208,9 @@ def train_head(
 
 
 def run(args: argparse.Namespace) -> tuple[RolloutResult, list[float]]:
-    windows = expert_windows(args.split, args.episodes, args.data_seed, args.horizon, args.state, 0.1, args.grid_cell)
+    windows = expert_windows(
+        args.split, args.episodes, args.data_seed, args.horizon, args.state, grid_cell=args.grid_cell
+    )
     head, history = train_head(
         *windows,
         steps=args.steps,

@@ -22,7 +22,7 @@ import numpy as np
 
 from agra_jax.diagnostics.forward import Passes
 from agra_jax.toyworld.env import ToyWorldEnv
-from agra_jax.toyworld.world import WORLD_H, WORLD_W
+from agra_jax.toyworld.world import video_token_cell
 
 TRAIN_SEED, TEST_SEED = 11, 12  # scenes of the id split, disjoint from the demo's 0 and 1000+
 RIDGE = (1.0, 10.0, 100.0)
@@ -37,8 +37,8 @@ def first_observations(scenes: int, seed: int) -> list[dict]:
 def token_index(pos, grid_hw: tuple[int, int]) -> int:
     """Row-major index of the token (of a ``grid_hw`` frame grid) that holds world position ``pos``."""
     gh, gw = grid_hw
-    row = min(int(pos[1] / WORLD_H * gh), gh - 1)
-    return row * gw + min(int(pos[0] / WORLD_W * gw), gw - 1)
+    dx, dy = video_token_cell(grid_hw)
+    return min(int(pos[1] / dy), gh - 1) * gw + min(int(pos[0] / dx), gw - 1)
 
 
 def video_hidden(passes: Passes, observations: list[dict], batch: int = 32, seed: int = 0) -> dict[int, np.ndarray]:

@@ -177,6 +177,13 @@ def initial_state(scene: Scene) -> WorldState:
     )
 
 
+def video_token_cell(token_grid: tuple[int, int]) -> tuple[float, float]:
+    """World units ``(dx, dy)`` one video token covers when the camera's ``WORLD_W x WORLD_H`` view is cut
+    into ``token_grid = (rows, cols)`` tokens (image / VAE downsampling / patch size)."""
+    rows, cols = token_grid
+    return WORLD_W / cols, WORLD_H / rows
+
+
 def inside_container(pos: np.ndarray, container_pos: tuple[float, float]) -> bool:
     inner = CONTAINER_HALF - CONTAINER_RIM
     return bool(np.all(np.abs(np.asarray(pos) - np.asarray(container_pos)) <= inner))
