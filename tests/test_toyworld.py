@@ -283,7 +283,40 @@ def test_rollout_tells_a_wrong_grasp_from_a_miss():
     wrong = rollout(distractor, "id", 4, seed=0, horizon=40, keep_frames=False)
     assert wrong.reached_any.all() and wrong.grasped_any.all() and not wrong.grasped.any()
     assert wrong.grasp_any_rate == 1.0 and wrong.grasp_rate == 0.0 and wrong.success_rate == 0.0
-    home = rollout(lambda obs: np.zeros(3, np.float32), "id", 8, seed=0, horizon=5, keep_frames=False)
+    home = rollout(lambda obs: np.zeros(3, np.float32), "id", 24, seed=0, horizon=5, keep_frames=False)
     near = [min(np.hypot(*np.subtract(o.pos, sc.hand_start)) for o in sc.objects) <= GRASP_RADIUS for sc in home.scenes]
-    assert home.reached_any.tolist() == near and 0 < sum(near) < 8  # a still hand reaches only what is under it
+    assert home.reached_any.tolist() == near and 0 < sum(near) < 24  # a still hand reaches only what is under it
     assert home.reach_any_rate == np.mean(near) and not home.grasped_any.any()
+
+
+def test_tolerances_fit_the_demo_video_token():
+    """The grasp radius and the box are sized to one video token of the demo (64x96 frames, 8x VAE, 2x2 patch):
+    a hand at the centre of the token holding the instructed object's centre grasps it in >= 90 % of scenes, and
+    that object opened over the centre of the box's token lands in the box (success) in every scene."""
+    from conftest import config_file
+
+    from agra_jax.models.agra_targets import video_token_grid
+    from agra_jax.models.vae import vae_config
+    from agra_jax.models.wam_config import wam_config
+    from agra_jax.toyworld.goal_oracle import snap_to_cell
+    from agra_jax.toyworld.world import initial_state, is_success, step_state, video_token_cell
+
+    cfg = config_file("demo")
+    patch = wam_config(cfg.model.preset).video.patch_size[1]
+    grid = video_token_grid(*cfg.data.image_size, vae_config(cfg.vae.preset).spatial_compression, patch)
+    cell = video_token_cell(grid)
+    assert grid == (4, 6) and cell == (0.25, 0.25)
+    grasped = placed = 0
+    scenes = [sample_scene("id", EVAL_SEED, e) for e in range(200)]
+    for sc in scenes:
+        st = initial_state(sc)
+        st.hand = snap_to_cell(st.obj_pos[sc.target_object], cell[0])
+        step_state(st, np.array([0.0, 0.0, 1.0]))  # close: the grip crosses 0.5
+        grasped += st.held == sc.target_object
+        st.held, st.grip = sc.target_object, 1.0  # carry it (whether or not the snapped grasp caught it)
+        st.hand = snap_to_cell(np.asarray(sc.containers[sc.target_container].pos), cell[0])
+        st.obj_pos[sc.target_object] = st.hand
+        for _ in range(2):
+            step_state(st, np.zeros(3))  # open: released once the grip falls below 0.5
+        placed += is_success(sc, st)
+    assert grasped >= 0.9 * len(scenes) and placed == len(scenes), (grasped, placed)

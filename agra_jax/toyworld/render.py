@@ -51,7 +51,7 @@ TEXTURES: dict[str, tuple[str, tuple[int, int, int], tuple[int, int, int], float
     "brick": ("bricks", (165, 82, 62), (205, 195, 185), 0.08),
     "dark_checker": ("checker", (52, 66, 60), (84, 100, 92), 0.12),
 }
-OPEN_GAP, CLOSED_GAP, FINGER_W, FINGER_UP, FINGER_DOWN = 0.19, 0.03, 0.03, 0.06, 0.05
+OPEN_GAP, CLOSED_GAP, FINGER_W, FINGER_UP, FINGER_DOWN = 0.30, 0.03, 0.03, 0.06, 0.05
 PALM_H, ARM_HALF_W = 0.03, 0.025
 CLASS_ID = {name: i for i, name in enumerate(CLASSES)}
 

@@ -27,11 +27,15 @@ WORLD_W, WORLD_H = 1.5, 1.0
 TABLE = (0.04, 0.2, 1.46, 0.97)  # x0, y0, x1, y1
 HAND_START_REGION = (0.3, 0.24, 1.2, 0.34)  # the hand starts in this "home" strip
 OBJECT_RADIUS = 0.06
-CONTAINER_HALF = 0.13
+# Tolerances sized to the demo's video token (0.25 x 0.25 world units: 64x96 pixels / 8x VAE / 2x2 patch, see
+# video_token_cell): a hand at the centre of the token that holds an object's centre can grasp it for ~95 % of the
+# positions in that token, and an object released over the centre of a box's token lands inside the box. (At 0.095 /
+# 0.13 the task needed sub-token precision: the goal oracle told only each entity's token solved 5-17.5 %.)
+CONTAINER_HALF = 0.17
 CONTAINER_RIM = 0.03
 MAX_STEP = 0.055
 GRIP_RATE = 0.5
-GRASP_RADIUS = 0.095  # half the open fingers' gap (render.OPEN_GAP): the object's centre lies between them
+GRASP_RADIUS = 0.15  # half the open fingers' gap (render.OPEN_GAP): the object's centre lies between them
 MAX_OBJECTS, MAX_CONTAINERS = 4, 2
 
 SHAPES = ("ball", "cube", "triangle", "diamond", "cross", "star")
