@@ -40,3 +40,37 @@ def test_head_only_stage_encodes_the_condition_frames_only(tmp_path):
 
     joint = build_task(demo_config(stage="joint"), str(tmp_path))
     assert joint.loss_cfg is joint.cfg and joint.loss_cfg.pass_taps().keys() == {"video", "action_cond"}
+
+
+def test_earlier_stage_checkpoint_wins_over_the_base_video_weights(tmp_path, monkeypatch):
+    """Stage 3 keeps stage 1's command line (``init.video_dit`` = base weights) and adds ``init.checkpoint``:
+    every group the checkpoint holds, the video DiT included, comes from it (the base weights used to overwrite
+    the video DiT)."""
+    import dataclasses
+
+    from agra_jax.training import checkpoints
+    from agra_jax.training.frozen import load_initial_params
+
+    cfg = demo_config(stage="head_finetune")
+    assert cfg.init.video_dit  # the demo's pretrained video DiT
+    cfg.init.checkpoint = str(tmp_path / "stage2" / "600")
+    task = build_task(cfg, str(tmp_path))
+    params = mesh_lib.unbox(jax.jit(task.init_params)(jax.random.PRNGKey(0)))
+    stage2 = jax.tree_util.tree_map(lambda x: np.full(x.shape, 0.5, x.dtype), params)
+    monkeypatch.setattr(checkpoints, "restore_params", lambda path: (stage2, {}, {}))
+
+    @dataclasses.dataclass
+    class State:
+        params: dict
+        ema_params: dict | None = None
+
+        def replace(self, **kw):
+            return dataclasses.replace(self, **kw)
+
+    loaded = load_initial_params(task, State(params)).params
+    assert loaded.keys() == params.keys() and "video_dit" in loaded
+    for path, leaf in jax.tree_util.tree_leaves_with_path(loaded):
+        assert np.all(np.asarray(leaf) == 0.5), path
+    stage2.pop("video_dit")  # a checkpoint without the video DiT: the base weights fill it
+    base = load_initial_params(task, State(params)).params["video_dit"]
+    assert not all(np.all(np.asarray(x) == 0.5) for x in jax.tree_util.tree_leaves(base))

@@ -13,6 +13,7 @@ from agra_jax.models.wam_config import wam_config
 from agra_jax.toyworld.env import ToyWorldEnv
 from agra_jax.toyworld.goal_oracle import (
     ENTITY_TOKENS,
+    TABLE_CENTRE,
     entity_tokens,
     expert_windows,
     parser,
@@ -60,9 +61,9 @@ def test_entity_tokens_type_and_place_every_entity():
     n_entities = 1 + len(p["object_positions"]) + len(p["container_positions"])
     assert tokens.shape == (ENTITY_TOKENS, 64) and not tokens[n_entities:].any()
     assert tokens[:n_entities, :5].sum(1).tolist() == [1.0] * n_entities  # one type each
-    np.testing.assert_allclose(tokens[0, 5:7], obs["state"][:2] - (0.75, 0.6), rtol=1e-5)  # the hand first
-    np.testing.assert_allclose(tokens[1, 5:7], p["target_pos"] - (0.75, 0.6), rtol=1e-5)  # then the target
-    np.testing.assert_allclose(tokens[2, 5:7], np.asarray(p["container_pos"]) - (0.75, 0.6), rtol=1e-5)
+    np.testing.assert_allclose(tokens[0, 5:7], obs["state"][:2] - TABLE_CENTRE, rtol=1e-5)  # the hand first
+    np.testing.assert_allclose(tokens[1, 5:7], p["target_pos"] - TABLE_CENTRE, rtol=1e-5)  # then the target
+    np.testing.assert_allclose(tokens[2, 5:7], np.asarray(p["container_pos"]) - TABLE_CENTRE, rtol=1e-5)
     assert tokens[1, 1] == tokens[2, 2] == 1.0 and tokens[3:n_entities, 1:3].sum() == 0.0
     assert state_features(obs, "entities").shape == (4,)
     assert not entity_tokens(obs, "goal", 64).any()
@@ -89,7 +90,7 @@ def test_grid_cell_snaps_entities_to_the_video_token_they_fall_in():
     exact, snapped = entity_tokens(obs, "entities", 64), entity_tokens(obs, "entities", 64, grid_cell=0.25)
     real = exact[:, :5].sum(1) > 0
     np.testing.assert_array_equal(snapped[:, :5], exact[:, :5])  # types unchanged
-    pos = snapped[real, 5:7] + (0.75, 0.6)
+    pos = snapped[real, 5:7] + TABLE_CENTRE
     np.testing.assert_allclose(np.mod(pos, 0.25), 0.125, atol=1e-6)  # every entity at a cell centre
     assert np.abs(snapped[real, 5:7] - exact[real, 5:7]).max() <= 0.125 + 1e-6
     assert not snapped[~real].any()

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -102,9 +103,30 @@ def _cli(workdir, *extra, nproc=None, devices=2):
         cmd = [sys.executable, "-m", "agra_jax.train", *args]
     # Output goes to a file: a pipe nobody reads fills up and blocks the child's logging threads.
     log = open(f"{workdir}.log", "a")
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT, text=True, start_new_session=True
+    )
     proc.log_path = log.name
     return proc
+
+
+def _run_restarting_a_stall(workdir, *extra, stall_s: int = 420, attempts: int = 2, **kwargs):
+    """``_cli`` to completion (exit 0). A run still going after ``stall_s`` is killed with its process group and
+    started afresh in an empty workdir, once: XLA:CPU's in-process collectives between fake devices deadlock now
+    and then (device threads waiting in different collectives, no progress; README, Status) where a healthy
+    run of these 2-step tests takes ~2 min. A second stall fails the test."""
+    for _ in range(attempts):
+        shutil.rmtree(workdir, ignore_errors=True)
+        proc = _cli(workdir, *extra, **kwargs)
+        try:
+            code = proc.wait(timeout=stall_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+            continue
+        assert code == 0, _tail(proc)
+        return proc
+    pytest.fail(f"{workdir}: stalled {attempts} times ({stall_s} s each)\n{_tail(proc)}")
 
 
 _FAULTHANDLER_FRAME = re.compile(r'^  File ".*", line \d+ in ')
@@ -194,10 +216,8 @@ def test_two_processes_equal_one_process(tmp_path):
     # (the shipped pretrained video DiT has the toy preset's widths, so the tiny model starts random)
     tiny = ("--config.model.preset=tiny", "--config.init.video_dit=")
     steps = ("--config.train.num_steps=2", "--config.mesh.fsdp=4", *tiny)
-    proc = _cli(one, *steps, devices=8)
-    assert proc.wait(timeout=900) == 0, _tail(proc)
-    proc = _cli(two, *steps, nproc=2)
-    assert proc.wait(timeout=900) == 0, _tail(proc)
+    _run_restarting_a_stall(one, *steps, devices=8)
+    _run_restarting_a_stall(two, *steps, nproc=2)
     a, b = _losses(one), _losses(two)
     assert a.keys() == b.keys()
     np.testing.assert_allclose(list(a.values()), list(b.values()), rtol=2e-5)

@@ -38,10 +38,12 @@ from agra_jax.models.action_dit import ActionDiT
 from agra_jax.models.wam_config import wam_config
 from agra_jax.toyworld.env import RolloutResult, ToyWorldEnv, rollout
 from agra_jax.toyworld.expert import expert_episode
+from agra_jax.toyworld.world import TABLE
 
 STATES = ("goal", "plain", "entities")
 ENTITY_TOKENS = 7  # hand + instructed object + instructed box + up to 3 other objects + 1 other box
 ENTITY_TYPES = ("hand", "target_object", "target_box", "object", "box")
+TABLE_CENTRE = ((TABLE[0] + TABLE[2]) / 2, (TABLE[1] + TABLE[3]) / 2)  # entity positions are centred on it
 
 
 def state_features(obs: dict, state: str) -> np.ndarray:
@@ -63,7 +65,7 @@ def snap_to_cell(pos: np.ndarray, cell: float) -> np.ndarray:
 
 def entity_tokens(obs: dict, state: str, width: int, grid_cell: float = 0.0) -> np.ndarray:
     """Guidance tokens ``[n, width]`` for ``obs``: one zero token unless ``state == "entities"`` (see the
-    module docstring); columns ``[type one-hot (5), x - 0.75, y - 0.6, 0...]``, positions snapped to
+    module docstring); columns ``[type one-hot (5), position - TABLE_CENTRE (2), 0...]``, positions snapped to
     :func:`snap_to_cell` when ``grid_cell > 0``."""
     tokens = np.zeros((ENTITY_TOKENS if state == "entities" else 1, width), np.float32)
     if state != "entities":
@@ -77,7 +79,7 @@ def entity_tokens(obs: dict, state: str, width: int, grid_cell: float = 0.0) -> 
     for row, (kind, pos) in enumerate(entities):
         tokens[row, ENTITY_TYPES.index(kind)] = 1.0
         pos = snap_to_cell(pos, grid_cell) if grid_cell > 0 else np.asarray(pos)
-        tokens[row, len(ENTITY_TYPES) : len(ENTITY_TYPES) + 2] = pos - (0.75, 0.6)
+        tokens[row, len(ENTITY_TYPES) : len(ENTITY_TYPES) + 2] = pos - TABLE_CENTRE
     return tokens
 
 

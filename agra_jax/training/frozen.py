@@ -118,8 +118,15 @@ def _replace_group(state, group: str, new: Any, source: str):
 
 
 def load_initial_params(task, state):
-    """Fill ``state.params`` from ``init.checkpoint`` (all groups it has) and/or ``init.video_dit``."""
+    """Fill ``state.params`` from ``init.video_dit`` (public base weights) and then ``init.checkpoint`` (an
+    earlier stage's step dir): the checkpoint wins for every group it holds, so a stage-3 run that keeps the
+    stage-1 command line (``init.video_dit`` set) continues from the stage-2 video DiT, not the base weights."""
     config = task.config
+    if config.init.video_dit:
+        cfg, params = _load_weights("cosmos", config.init.video_dit)
+        _check_same_architecture("init.video_dit", cfg, task.cfg.video, config.init.video_dit)
+        state = _replace_group(state, "video_dit", params, f"init.video_dit={config.init.video_dit}")
+        log.info("initialised video_dit from %s", config.init.video_dit)
     if config.init.checkpoint:
         from agra_jax.training.checkpoints import restore_params
 
@@ -128,9 +135,4 @@ def load_initial_params(task, state):
             if group in params:
                 state = _replace_group(state, group, params[group], f"init.checkpoint={config.init.checkpoint}")
                 log.info("initialised %s from %s", group, config.init.checkpoint)
-    if config.init.video_dit:
-        cfg, params = _load_weights("cosmos", config.init.video_dit)
-        _check_same_architecture("init.video_dit", cfg, task.cfg.video, config.init.video_dit)
-        state = _replace_group(state, "video_dit", params, f"init.video_dit={config.init.video_dit}")
-        log.info("initialised video_dit from %s", config.init.video_dit)
     return state
