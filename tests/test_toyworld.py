@@ -19,7 +19,7 @@ from agra_jax.toyworld import (
     sample_scene,
     save_rollout_grid,
 )
-from agra_jax.toyworld.render import HAND_COLORS, container_floor
+from agra_jax.toyworld.render import HAND_COLORS, OPEN_GAP, container_floor
 from agra_jax.toyworld.splits import (
     HELDOUT_COMBOS,
     INSTANCE_POSITIONS,
@@ -306,6 +306,7 @@ def test_tolerances_fit_the_demo_video_token():
     grid = video_token_grid(*cfg.data.image_size, vae_config(cfg.vae.preset).spatial_compression, patch)
     cell = video_token_cell(grid)
     assert grid == (4, 6) and cell == (0.25, 0.25)
+    assert OPEN_GAP == 2 * GRASP_RADIUS  # the rendered open fingers span the grasp radius
     grasped = placed = 0
     scenes = [sample_scene("id", EVAL_SEED, e) for e in range(200)]
     for sc in scenes:
