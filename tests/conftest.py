@@ -13,9 +13,10 @@ import pytest  # noqa: E402
 jax.config.update("jax_default_matmul_precision", "highest")
 # One persistent XLA cache for the whole test session (and its subprocesses): identical programs
 # (the same tiny training step in several tests) compile once.
-_CACHE = os.environ.setdefault(
-    "AGRA_TEST_XLA_CACHE", os.path.join(os.path.dirname(__file__), "..", ".pytest_cache", "xla")
-)
+# (an empty AGRA_TEST_XLA_CACHE counts as unset: abspath("") would put the cache files in the working directory)
+if not os.environ.get("AGRA_TEST_XLA_CACHE"):
+    os.environ["AGRA_TEST_XLA_CACHE"] = os.path.join(os.path.dirname(__file__), "..", ".pytest_cache", "xla")
+_CACHE = os.environ["AGRA_TEST_XLA_CACHE"]
 jax.config.update("jax_compilation_cache_dir", os.path.abspath(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
