@@ -217,7 +217,7 @@ def compute_loss(
         {"params": params["bridge"]}, _stack_tokens(hidden[cfg.head_pass], cfg.bridge_sources)
     )
     # ``action_noise_repeats`` (tau, eps) draws per sample share one video pass, bridge and cross K/V.
-    repeat = _repeat_rows(cfg.action_noise_repeats)
+    repeat = repeat_rows(cfg.action_noise_repeats)
     state = repeat(pad_to(batch["state"] * batch["state_mask"], a.max_state_dim, "batch['state']"))
     actions = repeat(pad_to(batch["actions"].astype(F32), a.max_action_dim, "batch['actions']"))
     action_mask = repeat(pad_to(batch["action_mask"].astype(F32), a.max_action_dim, "batch['action_mask']"))
@@ -242,7 +242,7 @@ def compute_loss(
     return total, metrics
 
 
-def _repeat_rows(r: int):
+def repeat_rows(r: int):
     """``x [..., B, ...] -> [..., r * B, ...]`` along ``axis`` (default 0): row ``r' * B + i`` = row ``i``
     (identity for ``r = 1``)."""
 

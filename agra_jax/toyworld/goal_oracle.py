@@ -35,6 +35,7 @@ import optax
 
 from agra_jax import flow, losses
 from agra_jax.models.action_dit import ActionDiT
+from agra_jax.models.wam import repeat_rows
 from agra_jax.models.wam_config import wam_config
 from agra_jax.toyworld.env import RolloutResult, ToyWorldEnv, rollout
 from agra_jax.toyworld.expert import expert_episode
@@ -185,7 +186,7 @@ def train_head(
 
     @jax.jit
     def step(params, opt, s, g, a, m, key):
-        s, g, a, m = (jnp.concatenate([x] * repeats) for x in (s, g, a, m))
+        s, g, a, m = map(repeat_rows(repeats), (s, g, a, m))
         k_tau, k_eps = jax.random.split(key)
         tau = flow.sample_action_tau(k_tau, n, *wam.action_beta, wam.action_noise_s)
         eps = jax.random.normal(k_eps, a.shape)
