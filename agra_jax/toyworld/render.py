@@ -24,6 +24,7 @@ from agra_jax.toyworld.world import (
     CONTAINER_COLORS,
     CONTAINER_HALF,
     CONTAINER_RIM,
+    GRASP_RADIUS,
     HAND_COLORS,
     INSTANCE_CONTAINER0,
     INSTANCE_OBJECT0,
@@ -51,7 +52,8 @@ TEXTURES: dict[str, tuple[str, tuple[int, int, int], tuple[int, int, int], float
     "brick": ("bricks", (165, 82, 62), (205, 195, 185), 0.08),
     "dark_checker": ("checker", (52, 66, 60), (84, 100, 92), 0.12),
 }
-OPEN_GAP, CLOSED_GAP, FINGER_W, FINGER_UP, FINGER_DOWN = 0.30, 0.03, 0.03, 0.06, 0.05
+OPEN_GAP = 2.0 * GRASP_RADIUS  # the open fingers span the grasp radius on either side of the hand centre
+CLOSED_GAP, FINGER_W, FINGER_UP, FINGER_DOWN = 0.03, 0.03, 0.06, 0.05
 PALM_H, ARM_HALF_W = 0.03, 0.025
 CLASS_ID = {name: i for i, name in enumerate(CLASSES)}
 
