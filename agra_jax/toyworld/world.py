@@ -35,7 +35,7 @@ CONTAINER_HALF = 0.17
 CONTAINER_RIM = 0.03
 MAX_STEP = 0.055
 GRIP_RATE = 0.5
-GRASP_RADIUS = 0.15  # the open fingers span ±GRASP_RADIUS (render.OPEN_GAP = 2x): an object centre within it is between them
+GRASP_RADIUS = 0.15  # the open fingers span ±GRASP_RADIUS (render.OPEN_GAP = 2x): a centre within it is between them
 MAX_OBJECTS, MAX_CONTAINERS = 4, 2
 
 SHAPES = ("ball", "cube", "triangle", "diamond", "cross", "star")
