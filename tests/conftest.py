@@ -46,6 +46,18 @@ def config_file(name: str, arg: str = ""):
     return module.get_config(arg)
 
 
+def demo_token_grid() -> tuple[int, int]:
+    """Video-token grid ``(rows, cols)`` of one ``configs/demo.py`` frame: image / VAE compression / patch."""
+    from agra_jax.models.agra_targets import video_token_grid
+    from agra_jax.models.vae import vae_config
+    from agra_jax.models.wam_config import wam_config
+
+    cfg = config_file("demo")
+    _, ph, pw = wam_config(cfg.model.preset).video.patch_size
+    assert ph == pw, "square patches"
+    return video_token_grid(*cfg.data.image_size, vae_config(cfg.vae.preset).spatial_compression, ph)
+
+
 def vae_init_config(vae_path: str):
     """The config fields ``training.frozen.vae_params`` reads: ``init.vae`` (``""``: random init), fp32."""
     import ml_collections

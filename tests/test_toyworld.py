@@ -293,17 +293,12 @@ def test_tolerances_fit_the_demo_video_token():
     """The grasp radius and the box are sized to one video token of the demo (64x96 frames, 8x VAE, 2x2 patch):
     a hand at the centre of the token holding the instructed object's centre grasps it in >= 90 % of scenes, and
     that object opened over the centre of the box's token lands in the box (success) in every scene."""
-    from conftest import config_file
+    from conftest import demo_token_grid
 
-    from agra_jax.models.agra_targets import video_token_grid
-    from agra_jax.models.vae import vae_config
-    from agra_jax.models.wam_config import wam_config
     from agra_jax.toyworld.goal_oracle import snap_to_cell
     from agra_jax.toyworld.world import initial_state, is_success, step_state, video_token_cell
 
-    cfg = config_file("demo")
-    patch = wam_config(cfg.model.preset).video.patch_size[1]
-    grid = video_token_grid(*cfg.data.image_size, vae_config(cfg.vae.preset).spatial_compression, patch)
+    grid = demo_token_grid()
     cell = video_token_cell(grid)
     assert grid == (4, 6) and cell == (0.25, 0.25)
     assert OPEN_GAP == 2 * GRASP_RADIUS  # the rendered open fingers span the grasp radius

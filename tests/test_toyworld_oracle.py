@@ -6,10 +6,8 @@ import argparse
 
 import numpy as np
 import pytest
-from conftest import config_file
+from conftest import config_file, demo_token_grid
 
-from agra_jax.models import vae as vae_lib
-from agra_jax.models.wam_config import wam_config
 from agra_jax.toyworld.env import ToyWorldEnv
 from agra_jax.toyworld.goal_oracle import (
     ENTITY_TOKENS,
@@ -78,11 +76,7 @@ def test_entities_mode_trains_and_rolls_out():
 
 def test_grid_cell_snaps_entities_to_the_video_token_they_fall_in():
     """``--grid_cell``: positions become the centre of their cell; the demo's token grid is 0.25 world units."""
-    config = config_file("demo")
-    latent = vae_lib.vae_config(config.vae.preset)
-    _, _, h, w, _ = latent.latent_shape((1, config.data.num_frames, *config.data.image_size, 3))
-    _, ph, pw = wam_config(config.model.preset).video.patch_size
-    assert video_token_cell((h // ph, w // pw)) == (0.25, 0.25)
+    assert video_token_cell(demo_token_grid()) == (0.25, 0.25)
     np.testing.assert_allclose(snap_to_cell(np.array([0.01, 0.26]), 0.25), [0.125, 0.375])
     np.testing.assert_allclose(snap_to_cell(np.array([0.7499, 0.5]), 0.25), [0.625, 0.625])
 
