@@ -22,7 +22,10 @@ def get_config(arg: str | None = None):
     c.model.variant = args.get("variant", "agra_l8")
     c.model.video_dtype = "float32"  # CPU: fp32 is faster than emulated bf16
     c.model.head_dtype = "float32"
-    c.model.video_remat = "none"
+    # XLA:CPU: recomputing all but the attention outputs beats stacking every residual of the layer scans
+    # (demo step at batch 8: 243 -> 195 ms)
+    c.model.video_remat = "save_attn"
+    c.model.head_remat = "save_attn"
     c.model.attention_impl = "xla"
     c.model.action_horizon = 16
     c.model.max_state_dim = 4

@@ -61,7 +61,7 @@ def test_bench_train_flops_mfu_and_memory(tmp_path):
     from agra_jax.training.task import build_task
 
     cfg = _tiny_demo(peak_tflops=0.5)
-    assert cfg.model.video_remat == "none"
+    apply_overrides(cfg, ["--config.model.video_remat=none"])  # keeps every residual; full remat below saves
     r = bench_train(cfg, workdir=str(tmp_path), warmup=1, iters=2, compile_options=FAST)
     print(f"\n{format_train(r)}")
     flops = build_task(cfg, str(tmp_path)).flops_per_step(8)

@@ -35,15 +35,18 @@ from agra_jax.models.wam_config import WAMConfig
 
 
 def small_wam_config(config) -> tuple[WAMConfig, tuple[int, int, int], int]:
-    """``(WAMConfig in fp32 with XLA attention, latent grid (T, h, w), text length)`` of a training config."""
+    """``(WAMConfig in fp32 with XLA attention, latent grid (T, h, w), text length)`` of a training config.
+
+    The remat policies stay the config's: they are a speed choice of the JAX side (the demo's ``save_attn``
+    is faster on CPU than keeping every residual), the torch reference keeps its activations."""
     from agra_jax.models import vae as vae_lib
     from agra_jax.training.task import wam_config_from
 
     cfg = wam_config_from(config)
     cfg = cfg.replace(
-        video=cfg.video.replace(dtype="float32", attention_impl="xla", remat="none"),
-        action=cfg.action.replace(dtype="float32", attention_impl="xla", remat="none"),
-        bridge=cfg.bridge.replace(dtype="float32", attention_impl="xla", remat="none"),
+        video=cfg.video.replace(dtype="float32", attention_impl="xla"),
+        action=cfg.action.replace(dtype="float32", attention_impl="xla"),
+        bridge=cfg.bridge.replace(dtype="float32", attention_impl="xla"),
     )
     vae_cfg = vae_lib.vae_config(config.vae.preset)
     h, w = config.data.image_size

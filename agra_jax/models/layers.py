@@ -35,6 +35,22 @@ def remat_policy(name: str):
     return policies[name]
 
 
+class TokenDense(nn.Dense):
+    """``nn.Dense`` applied to ``x [..., in]`` as one ``[prod(...), in]`` matmul.
+
+    Same parameters and result as ``nn.Dense``; the 2-D form makes the kernel gradient a matmul with one
+    contracting axis. With the leading axes contracted as several (``[B, N, in]``), XLA:CPU transposes the
+    cotangent before the weight-gradient matmul and fuses the producer's elementwise chain into that strided
+    transpose (``grad`` of the video DiT's GELU MLP: 9.4 -> 2.1 ms on 1536 tokens x 64 -> 256 -> 64).
+    """
+
+    @nn.compact
+    def __call__(self, inputs: jax.Array) -> jax.Array:
+        lead = inputs.shape[:-1]
+        y = super().__call__(inputs.reshape(-1, inputs.shape[-1]))
+        return y.reshape(*lead, y.shape[-1])
+
+
 def dense(
     features: int,
     name: str,
@@ -44,10 +60,10 @@ def dense(
     use_bias: bool = False,
     param_dtype: Dtype = jnp.float32,
     init_scale: float = 1.0,
-) -> nn.Dense:
+) -> TokenDense:
     """``nn.Dense`` whose kernel carries logical axis names ``axes`` = (in, out)."""
     kernel_init = nn.initializers.variance_scaling(init_scale, "fan_in", "truncated_normal")
-    return nn.Dense(
+    return TokenDense(
         features,
         use_bias=use_bias,
         dtype=dtype,
