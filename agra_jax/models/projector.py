@@ -12,6 +12,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from agra_jax.models.layers import TokenDense
+
 
 class _MLP(nn.Module):
     hidden: int
@@ -24,7 +26,7 @@ class _MLP(nn.Module):
         init = nn.initializers.xavier_uniform()
 
         def linear(features, name, axes):
-            return nn.Dense(
+            return TokenDense(
                 features,
                 dtype=dtype,
                 kernel_init=nn.with_logical_partitioning(init, axes),
