@@ -38,6 +38,8 @@ def test_real_config_lowers_on_8_devices(toy_source):
     assert info["analytic_tflop_per_step"] > 100  # batch 256 of 17x192x336 clips
     text = lowered.as_text()
     assert "sharding" in text
+    # the accelerator target's state is donated (the AOT memory counts it once), though lowered on CPU
+    assert "tf.aliasing_output" in text
     print(info)
 
 

@@ -8,7 +8,8 @@ timed, per side, is one full optimiser step:
 
 * JAX: the project's jitted ``make_train_step`` (noise draws, both video passes as one batched
   call, bridge, action DiT, AGRA, loss, backward, global-norm clip, per-group AdamW, non-finite
-  guard, grad-norm metrics), parameters donated, ``jax.block_until_ready`` on the new state.
+  guard, grad-norm metrics), the state donated as the training loop does it (not on CPU:
+  ``training.loop.donates_state``), ``jax.block_until_ready`` on the new state.
 * PyTorch: noise draws (``torch.randn`` / Beta, same distributions), ``compute_loss`` of
   ``agra_jax.torch_ref.WorldActionModel`` (diffusers ``CosmosTransformer3DModel`` + torch head),
   ``backward``, ``clip_grad_norm_`` and ``torch.optim.AdamW`` with the same two parameter groups,
@@ -95,6 +96,7 @@ def _install_resize_shim() -> None:
 
 def jax_trainer(cfg: WAMConfig, params: dict, config) -> tuple[Any, Any]:
     """``(state, step)``: the project's train step on precomputed inputs (``frozen`` is empty)."""
+    from agra_jax.training.loop import donates_state
     from agra_jax.training.optim import make_optimizer, param_labels
     from agra_jax.training.step import init_train_state, make_train_step
 
@@ -104,7 +106,8 @@ def jax_trainer(cfg: WAMConfig, params: dict, config) -> tuple[Any, Any]:
     def loss_fn(p, frozen, batch, rng):
         return compute_loss(cfg, p, batch, rng)
 
-    step = jax.jit(make_train_step(loss_fn, tx, labels, schedules), donate_argnums=(0,))
+    donate = (0,) if donates_state() else ()  # as the training loop
+    step = jax.jit(make_train_step(loss_fn, tx, labels, schedules), donate_argnums=donate)
     state = jax.jit(lambda p, k: init_train_state(p, tx, k, False))(params, jax.random.PRNGKey(config.train.seed))
     return state, step
 

@@ -73,7 +73,7 @@ def bench_memory(
                     k: jax.ShapeDtypeStruct((config.train.batch_size, *v.shape[1:]), v.dtype, sharding=batch_sh)
                     for k, v in sample.items()
                 }
-                jitted = jit_train_step(task, config, tx, labels, schedules, state_sh, frozen_sh, batch_sh)
+                jitted = jit_train_step(task, config, tx, labels, schedules, state_sh, frozen_sh, batch_sh, donate=True)
                 t0 = time.perf_counter()
                 lowered = jitted.lower(abstract_state, frozen, batch)
                 row: dict[str, Any] = {

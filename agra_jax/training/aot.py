@@ -61,7 +61,7 @@ def lower_train_step(task, config, mesh):
         frozen_sh = nn.logical_to_mesh_sharding(frozen_specs, mesh, rules)
         batch_sh = NamedSharding(mesh, PartitionSpec(("data", "fsdp")))
         batch = abstract_batch(task, config.train.batch_size)
-        jitted = jit_train_step(task, config, tx, labels, schedules, state_sh, frozen_sh, batch_sh)
+        jitted = jit_train_step(task, config, tx, labels, schedules, state_sh, frozen_sh, batch_sh, donate=True)
         lowered = jitted.lower(abstract_state, frozen, batch)
     count = lambda tree: int(sum(np.prod(x.shape) for x in jax.tree_util.tree_leaves(tree)))  # noqa: E731
     info = {

@@ -78,14 +78,24 @@ def _frozen_shardings(frozen, mesh, rules):
     return mesh_lib.fit_to_shapes(mesh_lib.unbox(frozen), nn.logical_to_mesh_sharding(specs, mesh, rules))
 
 
-def jit_train_step(task, config, tx, labels, schedules, state_sh, frozen_sh, batch_sh, *, options=None):
-    """The one jitted train step: explicit in/out shardings, the state donated (loop, AOT, benchmarks)."""
+def donates_state() -> bool:
+    """Whether the train step donates its input state on this backend: on accelerators yes (the update reuses the
+    state's memory); on CPU no -- XLA:CPU then copies donated buffers inside the step (demo model on the 2-core
+    CPU: 119 -> 105 ms per step at batch 8, 197 -> 185 ms at batch 16) and host memory is not what binds."""
+    return jax.default_backend() != "cpu"
+
+
+def jit_train_step(
+    task, config, tx, labels, schedules, state_sh, frozen_sh, batch_sh, *, options=None, donate: bool | None = None
+):
+    """The one jitted train step (loop, AOT, benchmarks): explicit in/out shardings; the state donated when
+    ``donate`` (default :func:`donates_state`; the AOT memory analysis of an accelerator topology passes True)."""
     step_fn = make_train_step(task.loss_fn, tx, labels, schedules, config.train.ema_decay)
     return jax.jit(
         step_fn,
         in_shardings=(state_sh, frozen_sh, batch_sh),
         out_shardings=(state_sh, None),
-        donate_argnums=(0,),
+        donate_argnums=(0,) if (donates_state() if donate is None else donate) else (),
         compiler_options=options,
     )
 
