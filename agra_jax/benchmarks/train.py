@@ -2,8 +2,8 @@
 
 ``bench_train(config)`` builds the task exactly as ``agra_jax.training.loop.train`` does (mesh,
 directly-sharded state, frozen VAE / target encoder / text table, the jitted ``make_train_step``, the state
-donated off CPU: ``loop.donates_state``), draws one batch from the task's own data iterator, AOT-compiles the step (timed:
-``compile_s``) and then times ``iters`` steps on that device-resident batch after ``warmup`` untimed
+donated off CPU: ``loop.donates_state``), draws one batch from the task's own data iterator, AOT-compiles
+the step (timed: ``compile_s``) and then times ``iters`` steps on that device-resident batch after ``warmup`` untimed
 ones, each ended by ``jax.block_until_ready`` on the new state and metrics. The loader is not in the
 timed region (see ``python -m agra_jax.bench data``). Reported: median step time, samples/s, analytic
 TFLOP per step (``task.flops_per_step``: matmul FLOPs, 3x forward for trained parts, 1x for frozen
