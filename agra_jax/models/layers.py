@@ -61,7 +61,7 @@ def dense(
     param_dtype: Dtype = jnp.float32,
     init_scale: float = 1.0,
 ) -> TokenDense:
-    """``nn.Dense`` whose kernel carries logical axis names ``axes`` = (in, out)."""
+    """A :class:`TokenDense` whose kernel carries logical axis names ``axes`` = (in, out)."""
     kernel_init = nn.initializers.variance_scaling(init_scale, "fan_in", "truncated_normal")
     return TokenDense(
         features,
