@@ -91,11 +91,13 @@ def jit_train_step(
     """The one jitted train step (loop, AOT, benchmarks): explicit in/out shardings; the state donated when
     ``donate`` (default :func:`donates_state`; the AOT memory analysis of an accelerator topology passes True)."""
     step_fn = make_train_step(task.loss_fn, tx, labels, schedules, config.train.ema_decay)
+    if donate is None:
+        donate = donates_state()
     return jax.jit(
         step_fn,
         in_shardings=(state_sh, frozen_sh, batch_sh),
         out_shardings=(state_sh, None),
-        donate_argnums=(0,) if (donates_state() if donate is None else donate) else (),
+        donate_argnums=(0,) if donate else (),
         compiler_options=options,
     )
 
