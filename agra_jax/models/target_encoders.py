@@ -19,7 +19,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from agra_jax.models.layers import attention, dense
+from agra_jax.models.layers import TokenDense, attention, dense
 from agra_jax.models.target_encoder_config import TargetEncoderConfig
 from agra_jax.models.vit_resize import resize_2d, resize_pos_grid
 
@@ -38,7 +38,7 @@ def _layer_norm(cfg: TargetEncoderConfig, name: str) -> nn.LayerNorm:
     )
 
 
-def _linear(cfg: TargetEncoderConfig, features: int, name: str, axes: tuple[str, str]) -> nn.Dense:
+def _linear(cfg: TargetEncoderConfig, features: int, name: str, axes: tuple[str, str]) -> TokenDense:
     return dense(features, name, axes, dtype=cfg.compute_dtype, use_bias=True, param_dtype=cfg.weight_dtype)
 
 
