@@ -289,6 +289,25 @@ def test_rollout_tells_a_wrong_grasp_from_a_miss():
     assert home.reach_any_rate == np.mean(near) and not home.grasped_any.any()
 
 
+def test_rollout_counts_drops_of_the_instructed_object():
+    """``drops``: a release of the instructed object outside its box counts (a grip that flickers open right
+    after the grasp drops it every time); the expert's one release, inside the box, does not."""
+
+    def fumble(obs):
+        p = obs["privileged"]
+        gap = np.asarray(p["target_pos"]) - obs["state"][:2]
+        dist = np.linalg.norm(gap / MAX_STEP)
+        if dist > 0.2:
+            return np.array([*(gap / MAX_STEP / max(dist, 1.0)), 0.0], np.float32)
+        return np.array([0.0, 0.0, 1.0 - obs["state"][3]], np.float32)  # close; once held, open again
+
+    flicker = rollout(fumble, "id", 3, seed=0, horizon=30, keep_frames=False)
+    assert flicker.grasped.all() and not flicker.success.any()
+    assert (flicker.drops >= 5).all() and flicker.drops_per_episode == np.mean(flicker.drops)
+    expert = rollout(ExpertPolicy(), "id", 6, seed=0, horizon=60, keep_frames=False)
+    assert expert.success.all() and not expert.drops.any() and expert.drops_per_episode == 0.0
+
+
 def test_tolerances_fit_the_demo_video_token():
     """The grasp radius and the box are sized to one video token of the demo (64x96 frames, 8x VAE, 2x2 patch):
     a hand at the centre of the token holding the instructed object's centre grasps it in >= 90 % of scenes, and

@@ -98,6 +98,7 @@ def evaluate(
             "grasp": float(result.grasp_rate),
             "grasp_any": float(result.grasp_any_rate),
             "reach_any": float(result.reach_any_rate),
+            "drops_per_episode": result.drops_per_episode,
             **reliance,
             "grid": str(grid),
             "mean_length": float(np.mean(result.lengths)),
@@ -106,6 +107,7 @@ def evaluate(
         print(
             f"{split:10s} success {result.success_rate:.3f} (grasped the instructed object {result.grasp_rate:.3f}"
             f" / any {result.grasp_any_rate:.3f}, reached an object {result.reach_any_rate:.3f},"
+            f" dropped it {result.drops_per_episode:.2f}x per episode,"
             f" image reliance {reliance['image_reliance']:.2f}) over {episodes} episodes  ({grid})"
         )
     with open(os.path.join(out_dir, "eval.json"), "w") as fh:

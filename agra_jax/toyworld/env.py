@@ -98,6 +98,7 @@ class RolloutResult:
     # Failure decomposition (any object, instructed or not): localisation and motor skill apart from grounding.
     reached_any: np.ndarray  # bool [E]: the hand centre came within GRASP_RADIUS of some object at some step
     grasped_any: np.ndarray  # bool [E]: some object was held at some step
+    drops: np.ndarray  # int [E]: releases of the instructed object that did not end in success (outside its box)
     frames: list[np.ndarray]  # per episode uint8 [lengths[e] + 1, H, W, 3]
     instructions: list[str]
     scenes: list[Scene]
@@ -117,6 +118,10 @@ class RolloutResult:
     @property
     def grasp_any_rate(self) -> float:
         return _rate(self.grasped_any)
+
+    @property
+    def drops_per_episode(self) -> float:
+        return float(np.mean(self.drops)) if len(self.drops) else 0.0
 
 
 def _rate(flags: np.ndarray) -> float:
@@ -142,7 +147,7 @@ def rollout(
     env = ToyWorldEnv(split, seed, height, width, horizon)
     seeds = range(episodes) if isinstance(episodes, int) else list(episodes)
     n = len(seeds)
-    res = RolloutResult(*(np.zeros(n, d) for d in (bool, np.int64, bool, bool, bool)), [], [], [])
+    res = RolloutResult(*(np.zeros(n, d) for d in (bool, np.int64, bool, bool, bool, np.int64)), [], [], [])
     for e, ep in enumerate(seeds):
         obs = env.reset(int(ep))
         if hasattr(policy_fn, "reset"):
@@ -151,7 +156,9 @@ def rollout(
         while not done:
             chunk = np.asarray(policy_fn(obs), np.float32)
             for a in chunk.reshape(-1, chunk.shape[-1]):
+                held_target = env.state.held == env.scene.target_object
                 obs, _, done, info = env.step(a)
+                res.drops[e] += held_target and info["held"] < 0 and not info["success"]
                 res.grasped[e] |= info["held"] == env.scene.target_object
                 res.grasped_any[e] |= info["held"] >= 0
                 gap = np.linalg.norm(env.state.obj_pos - env.state.hand, axis=-1).min()
