@@ -45,7 +45,7 @@ def test_head_only_stage_encodes_the_condition_frames_only(tmp_path):
 def test_earlier_stage_checkpoint_wins_over_the_base_video_weights(tmp_path, monkeypatch):
     """Stage 3 keeps stage 1's command line (``init.video_dit`` = base weights) and adds ``init.checkpoint``:
     every group the checkpoint holds, the video DiT included, comes from it (the base weights used to overwrite
-    the video DiT)."""
+    the video DiT), and base weights the checkpoint supersedes are not read."""
     import dataclasses
 
     from agra_jax.training import checkpoints
@@ -67,10 +67,17 @@ def test_earlier_stage_checkpoint_wins_over_the_base_video_weights(tmp_path, mon
         def replace(self, **kw):
             return dataclasses.replace(self, **kw)
 
+    from agra_jax.training import frozen
+
+    reads = []
+    real_load = frozen._load_weights
+    monkeypatch.setattr(frozen, "_load_weights", lambda *a: reads.append(a) or real_load(*a))
     loaded = load_initial_params(task, State(params)).params
+    assert reads == []  # the checkpoint holds the video DiT: init.video_dit is not read
     assert loaded.keys() == params.keys() and "video_dit" in loaded
     for path, leaf in jax.tree_util.tree_leaves_with_path(loaded):
         assert np.all(np.asarray(leaf) == 0.5), path
     stage2.pop("video_dit")  # a checkpoint without the video DiT: the base weights fill it
     base = load_initial_params(task, State(params)).params["video_dit"]
+    assert [a[1] for a in reads] == [cfg.init.video_dit]
     assert not all(np.all(np.asarray(x) == 0.5) for x in jax.tree_util.tree_leaves(base))

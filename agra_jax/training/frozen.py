@@ -118,21 +118,25 @@ def _replace_group(state, group: str, new: Any, source: str):
 
 
 def load_initial_params(task, state):
-    """Fill ``state.params`` from ``init.video_dit`` (public base weights) and then ``init.checkpoint`` (an
-    earlier stage's step dir): the checkpoint wins for every group it holds, so a stage-3 run that keeps the
-    stage-1 command line (``init.video_dit`` set) continues from the stage-2 video DiT, not the base weights."""
+    """Fill ``state.params`` from ``init.checkpoint`` (an earlier stage's step dir) and ``init.video_dit``
+    (public base weights): the checkpoint wins for every group it holds, so a stage-3 run that keeps the
+    stage-1 command line (``init.video_dit`` set) continues from the stage-2 video DiT, not the base weights;
+    the base weights are then not read at all (a full 2B Cosmos read at real scale)."""
     config = task.config
-    if config.init.video_dit:
-        cfg, params = _load_weights("cosmos", config.init.video_dit)
-        _check_same_architecture("init.video_dit", cfg, task.cfg.video, config.init.video_dit)
-        state = _replace_group(state, "video_dit", params, f"init.video_dit={config.init.video_dit}")
-        log.info("initialised video_dit from %s", config.init.video_dit)
+    from_checkpoint: dict[str, Any] = {}
     if config.init.checkpoint:
         from agra_jax.training.checkpoints import restore_params
 
         params, _, _ = restore_params(config.init.checkpoint)
-        for group in state.params:
-            if group in params:
-                state = _replace_group(state, group, params[group], f"init.checkpoint={config.init.checkpoint}")
-                log.info("initialised %s from %s", group, config.init.checkpoint)
+        from_checkpoint = {group: params[group] for group in state.params if group in params}
+    if config.init.video_dit and "video_dit" in from_checkpoint:
+        log.info("init.video_dit=%s not read: init.checkpoint holds the video DiT", config.init.video_dit)
+    elif config.init.video_dit:
+        cfg, params = _load_weights("cosmos", config.init.video_dit)
+        _check_same_architecture("init.video_dit", cfg, task.cfg.video, config.init.video_dit)
+        state = _replace_group(state, "video_dit", params, f"init.video_dit={config.init.video_dit}")
+        log.info("initialised video_dit from %s", config.init.video_dit)
+    for group, params in from_checkpoint.items():
+        state = _replace_group(state, group, params, f"init.checkpoint={config.init.checkpoint}")
+        log.info("initialised %s from %s", group, config.init.checkpoint)
     return state
