@@ -48,7 +48,7 @@ def test_earlier_stage_checkpoint_wins_over_the_base_video_weights(tmp_path, mon
     the video DiT), and base weights the checkpoint supersedes are not read."""
     import dataclasses
 
-    from agra_jax.training import checkpoints
+    from agra_jax.training import checkpoints, frozen
     from agra_jax.training.frozen import load_initial_params
 
     cfg = demo_config(stage="head_finetune")
@@ -66,8 +66,6 @@ def test_earlier_stage_checkpoint_wins_over_the_base_video_weights(tmp_path, mon
 
         def replace(self, **kw):
             return dataclasses.replace(self, **kw)
-
-    from agra_jax.training import frozen
 
     reads = []
     real_load = frozen._load_weights

@@ -267,6 +267,15 @@ def test_image_reliance_tells_a_blind_policy_from_a_seeing_one():
         image_reliance(_FakePolicy(True), "id", episodes=1)
 
 
+def _reach_then_grip(obs: dict, goal, grip: float) -> np.ndarray:
+    """An action towards ``goal`` at full speed with the gripper open; once there, stand still at ``grip``."""
+    gap = np.asarray(goal) - obs["state"][:2]
+    dist = np.linalg.norm(gap / MAX_STEP)
+    if dist > 0.2:
+        return np.array([*(gap / MAX_STEP / max(dist, 1.0)), 0.0], np.float32)
+    return np.array([0.0, 0.0, grip], np.float32)
+
+
 def test_rollout_tells_a_wrong_grasp_from_a_miss():
     """``grasped_any`` / ``reached_any``: a policy that picks a distractor reaches and grasps *an* object but
     never the instructed one; a hand that stays put reaches only what lies under its start."""
@@ -274,11 +283,7 @@ def test_rollout_tells_a_wrong_grasp_from_a_miss():
     def distractor(obs):
         p = obs["privileged"]
         other = next(i for i in range(len(p["object_positions"])) if i != p["target_object"])
-        gap = np.asarray(p["object_positions"][other]) - obs["state"][:2]
-        dist = np.linalg.norm(gap / MAX_STEP)
-        if dist > 0.2:
-            return np.array([*(gap / MAX_STEP / max(dist, 1.0)), 0.0], np.float32)
-        return np.array([0.0, 0.0, 1.0], np.float32)
+        return _reach_then_grip(obs, p["object_positions"][other], 1.0)
 
     wrong = rollout(distractor, "id", 4, seed=0, horizon=40, keep_frames=False)
     assert wrong.reached_any.all() and wrong.grasped_any.all() and not wrong.grasped.any()
@@ -293,13 +298,8 @@ def test_rollout_counts_drops_of_the_instructed_object():
     """``drops``: a release of the instructed object outside its box counts (a grip that flickers open right
     after the grasp drops it every time); the expert's one release, inside the box, does not."""
 
-    def fumble(obs):
-        p = obs["privileged"]
-        gap = np.asarray(p["target_pos"]) - obs["state"][:2]
-        dist = np.linalg.norm(gap / MAX_STEP)
-        if dist > 0.2:
-            return np.array([*(gap / MAX_STEP / max(dist, 1.0)), 0.0], np.float32)
-        return np.array([0.0, 0.0, 1.0 - obs["state"][3]], np.float32)  # close; once held, open again
+    def fumble(obs):  # close over the instructed object; once it is held, open again
+        return _reach_then_grip(obs, obs["privileged"]["target_pos"], 1.0 - obs["state"][3])
 
     flicker = rollout(fumble, "id", 3, seed=0, horizon=30, keep_frames=False)
     assert flicker.grasped.all() and not flicker.success.any()

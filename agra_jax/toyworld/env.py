@@ -121,12 +121,12 @@ class RolloutResult:
 
     @property
     def drops_per_episode(self) -> float:
-        return float(np.mean(self.drops)) if len(self.drops) else 0.0
+        return _rate(self.drops)
 
 
-def _rate(flags: np.ndarray) -> float:
-    """The fraction of episodes flagged (0.0 for none)."""
-    return float(np.mean(flags)) if len(flags) else 0.0
+def _rate(per_episode: np.ndarray) -> float:
+    """The mean over episodes (0.0 for none): the fraction flagged for a bool array, the mean count for ints."""
+    return float(np.mean(per_episode)) if len(per_episode) else 0.0
 
 
 def rollout(
