@@ -60,6 +60,9 @@ def base_config() -> ml_collections.ConfigDict:
     c.target.source = "official"  # where the weights come from: official | hf (position-embedding resize rule)
     c.target.image_size = 448
     c.target.dtype = "bfloat16"
+    # segmentation only: > 0 gives the instructed object and box classes of their own, weighted this much in the
+    # class fractions (an instruction-dependent target; the toy world's video pretraining grounds the text with it)
+    c.target.instructed_weight = 0.0
 
     c.text = ml_collections.ConfigDict()
     c.text.kind = "cache"  # cache: embeddings from `python -m agra_jax.data.embed_text`; hashed: word hashing

@@ -1,5 +1,6 @@
 """What the training task differentiates per stage: with the video DiT frozen (``head_finetune``,
-``freeze_backbone``) only the action loss is formed, from the condition frames alone."""
+``freeze_backbone``) only the action loss is formed, from the condition frames alone; with the head frozen
+(``video_only``) the action loss is not formed at all."""
 
 from __future__ import annotations
 
@@ -79,3 +80,27 @@ def test_earlier_stage_checkpoint_wins_over_the_base_video_weights(tmp_path, mon
     base = load_initial_params(task, State(params)).params["video_dit"]
     assert [a[1] for a in reads] == [cfg.init.video_dit]
     assert not all(np.all(np.asarray(x) == 0.5) for x in jax.tree_util.tree_leaves(base))
+
+
+def test_video_only_stage_never_runs_the_frozen_head(tmp_path):
+    """``video_only``: the loss is the video flow loss (+ AGRA when on, its projector learning with the video
+    DiT); the frozen random head is not run, so it cannot steer the video DiT."""
+    cfg = demo_config(stage="video_only")
+    task = build_task(cfg, str(tmp_path))
+    assert task.loss_cfg.lambda_action == 0 and task.cfg.lambda_action > 0  # the checkpoint layout is unchanged
+    agra_layer = task.cfg.agra_layers[0]
+    assert task.loss_cfg.pass_taps() == {"video": (), "action_cond": (agra_layer,)}  # AGRA aligns the sigma=1 pass
+    params = mesh_lib.unbox(jax.jit(task.init_params)(jax.random.PRNGKey(0)))
+    frozen = mesh_lib.unbox(task.init_frozen())
+    batch = next(task.data_iterator(3, 0, 1))
+    rng = jax.random.PRNGKey(1)
+    loss_fn = jax.jit(task.loss_fn)
+    loss, metrics = loss_fn(params, frozen, batch, rng)
+    assert set(metrics) == {"loss_video", "loss_agra", "loss"}
+    expected = task.cfg.lambda_video * metrics["loss_video"] + task.cfg.lambda_agra * metrics["loss_agra"]
+    assert rel_err(loss, expected) <= 1e-6
+    other_head = {k: jax.tree_util.tree_map(lambda x: x + 1.0, params[k]) for k in ("bridge", "action_dit")}
+    assert float(loss_fn({**params, **other_head}, frozen, batch, rng)[0]) == float(loss)
+
+    cfg.model.variant = "wam"
+    assert build_task(cfg, str(tmp_path)).loss_cfg.pass_taps() == {"video": ()}  # no AGRA: one pass

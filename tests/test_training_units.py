@@ -63,6 +63,18 @@ def test_stage_groups():
         trainable_groups("pretrain")
 
 
+def test_agra_projector_learns_with_whichever_group_trains():
+    """The AGRA projector is part of the head's optimiser group, and of the video DiT's in ``video_only`` (where
+    AGRA is part of the video loss: a frozen random projector would be aligned to instead)."""
+    params = {**_params(), "agra_projector": {"w": jnp.zeros((2, 2), jnp.float32)}}
+    expected = {"video_only": "video", "joint": "action", "head_finetune": "action"}
+    for stage, label in expected.items():
+        labels = param_labels(params, stage)
+        assert labels["agra_projector"]["w"] == label, stage
+        assert labels["video_dit"]["w"] == ("frozen" if stage == "head_finetune" else "video")
+        assert labels["action_dit"]["w"] == ("frozen" if stage == "video_only" else "action")
+
+
 def test_frozen_group_has_no_state_and_never_moves():
     params = _params()
     labels = param_labels(params, "head_finetune")

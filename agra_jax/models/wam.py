@@ -150,7 +150,8 @@ def compute_loss(
     rng: jax.Array,
     noise: dict[str, jax.Array] | None = None,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """Total loss and metrics ``{"loss_video", "loss_action", "loss_agra" (AGRA on), "loss"}``.
+    """Total loss and metrics ``{"loss_video", "loss_action", "loss_agra" (AGRA on), "loss"}``; with
+    ``lambda_action = 0`` the head is not run and ``loss_action`` is absent.
 
     ``noise`` overrides any of the draws of :func:`draw_noise` (for parity tests); the rest come from
     ``rng``. Jittable (``cfg`` static).
@@ -212,22 +213,9 @@ def compute_loss(
         metrics["loss_video"] = losses.video_flow_loss(velocity, x0, noise["video_eps"], cond)
         total = total + cfg.lambda_video * metrics["loss_video"]
 
-    a = cfg.action
-    guidance = Bridge(cfg.bridge, a.num_blocks).apply(
-        {"params": params["bridge"]}, _stack_tokens(hidden[cfg.head_pass], cfg.bridge_sources)
-    )
-    # ``action_noise_repeats`` (tau, eps) draws per sample share one video pass, bridge and cross K/V.
-    repeat = repeat_rows(cfg.action_noise_repeats)
-    state = repeat(pad_to(batch["state"] * batch["state_mask"], a.max_state_dim, "batch['state']"))
-    actions = repeat(pad_to(batch["actions"].astype(F32), a.max_action_dim, "batch['actions']"))
-    action_mask = repeat(pad_to(batch["action_mask"].astype(F32), a.max_action_dim, "batch['action_mask']"))
-    tau = noise["action_tau"]
-    noisy = flow.interpolate(actions, noise["action_eps"], tau)
-    dit, head = ActionDiT(a), {"params": params["action_dit"]}
-    kv = jax.tree.map(lambda x: repeat(x, axis=1), dit.apply(head, guidance, method="guidance_kv"))  # [N, B, ...]
-    pred = dit.apply(head, kv, state, noisy, tau, repeat(batch["embodiment_id"]), method="velocity")
-    metrics["loss_action"] = losses.masked_mse(pred, flow.velocity_target(actions, noise["action_eps"]), action_mask)
-    total = total + cfg.lambda_action * metrics["loss_action"]
+    if cfg.lambda_action > 0:
+        metrics["loss_action"] = _action_loss(cfg, params, hidden[cfg.head_pass], batch, noise)
+        total = total + cfg.lambda_action * metrics["loss_action"]
 
     if cfg.agra:
         if "agra_target" not in batch:
@@ -240,6 +228,25 @@ def compute_loss(
         total = total + cfg.lambda_agra * metrics["loss_agra"]
     metrics["loss"] = total
     return total, metrics
+
+
+def _action_loss(cfg: WAMConfig, params: dict, hidden: dict[int, jax.Array], batch: dict, noise: dict) -> jax.Array:
+    """The head's flow-matching loss on the tapped ``hidden`` states of its video pass."""
+    a = cfg.action
+    guidance = Bridge(cfg.bridge, a.num_blocks).apply(
+        {"params": params["bridge"]}, _stack_tokens(hidden, cfg.bridge_sources)
+    )
+    # ``action_noise_repeats`` (tau, eps) draws per sample share one video pass, bridge and cross K/V.
+    repeat = repeat_rows(cfg.action_noise_repeats)
+    state = repeat(pad_to(batch["state"] * batch["state_mask"], a.max_state_dim, "batch['state']"))
+    actions = repeat(pad_to(batch["actions"].astype(F32), a.max_action_dim, "batch['actions']"))
+    action_mask = repeat(pad_to(batch["action_mask"].astype(F32), a.max_action_dim, "batch['action_mask']"))
+    tau = noise["action_tau"]
+    noisy = flow.interpolate(actions, noise["action_eps"], tau)
+    dit, head = ActionDiT(a), {"params": params["action_dit"]}
+    kv = jax.tree.map(lambda x: repeat(x, axis=1), dit.apply(head, guidance, method="guidance_kv"))  # [N, B, ...]
+    pred = dit.apply(head, kv, state, noisy, tau, repeat(batch["embodiment_id"]), method="velocity")
+    return losses.masked_mse(pred, flow.velocity_target(actions, noise["action_eps"]), action_mask)
 
 
 def repeat_rows(r: int):

@@ -205,13 +205,17 @@ class WAMConfig:
         return self.bridge.sources(self.video.num_layers, self.action.num_blocks)
 
     def pass_taps(self) -> dict[str, tuple[int, ...]]:
-        """Layers tapped in each video pass (``"video"``, ``"action_cond"``); a missing key = pass not run."""
+        """Layers tapped in each video pass (``"video"``, ``"action_cond"``); a missing key = pass not run.
+        With ``lambda_action = 0`` the head (bridge, action DiT) is not run and taps nothing."""
         taps: dict[str, set[int]] = {}
-        if self.lambda_video > 0 or self.head_pass == "video" or (self.agra and self.aligned_pass == "video"):
+        head = self.lambda_action > 0
+        aligned = self.aligned_pass if self.agra else None
+        if self.lambda_video > 0 or (head and self.head_pass == "video") or aligned == "video":
             taps["video"] = set()
-        if self.head_pass == "action_cond" or (self.agra and self.aligned_pass == "action_cond"):
+        if (head and self.head_pass == "action_cond") or aligned == "action_cond":
             taps["action_cond"] = set()
-        taps[self.head_pass] |= set(self.bridge_sources)
+        if head:
+            taps[self.head_pass] |= set(self.bridge_sources)
         if self.agra:
             taps[self.aligned_pass] |= set(self.agra_layers)
         return {k: tuple(sorted(v)) for k, v in taps.items()}

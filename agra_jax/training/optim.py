@@ -45,6 +45,8 @@ def param_labels(params: Mapping[str, Any], stage: str, freeze_backbone: bool = 
     for key, sub in params.items():
         group = group_of(key)
         label = group if active[group] else "frozen"
+        if key == "agra_projector" and label == "frozen" and active["video"]:
+            label = "video"  # video_only: AGRA is part of the video DiT's loss, its projector learns with it
         labels[key] = jax.tree_util.tree_map(lambda _, label=label: label, sub)
     return labels
 

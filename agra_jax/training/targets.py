@@ -4,6 +4,11 @@
 classes and average-pooled to the video token grid -> ``[B, T', h, w, C]`` class fractions. It is the
 perfectly semantic target (the upper bound of what a foundation encoder can offer) and exists only
 for datasets that ship ground-truth maps (the toy world's ``toyworld/masks/episode_*.npz``).
+With ``target.instructed_weight = w > 0`` the instructed object's and the instructed box's pixels (from the
+instance map and the episode's scene) become classes of their own (:data:`INSTRUCTED_OBJECT`,
+:data:`INSTRUCTED_BOX`) whose fractions are scaled by ``w``: an instruction-dependent target, what the toy
+world's video pretraining aligns to so that its micro Cosmos grounds the text as Cosmos does at layer 8 (the paper's
+text-to-video cross-attention figure).
 """
 
 from __future__ import annotations
@@ -20,9 +25,12 @@ import numpy as np
 from agra_jax.models.target_encoder_config import TargetEncoderConfig, dinov2_config, siglip_config
 from agra_jax.models.target_encoders import VisionTransformer
 from agra_jax.models.video_dit_config import ConfigError
+from agra_jax.toyworld.world import CLASSES, INSTANCE_CONTAINER0, INSTANCE_OBJECT0
 from agra_jax.training import flops as flops_lib
 
 KINDS = ("dinov2", "siglip", "segmentation")
+# Class ids of the instruction-dependent segmentation target, after the renderer's classes.
+INSTRUCTED_OBJECT, INSTRUCTED_BOX = len(CLASSES), len(CLASSES) + 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -30,14 +38,23 @@ class TargetSpec:
     kind: str
     dim: int
     encoder: TargetEncoderConfig | None = None
+    instructed_weight: float = 0.0  # segmentation only, see the module docstring
 
     @staticmethod
     def from_config(target_cfg, wam_cfg) -> TargetSpec:
         kind = target_cfg.kind
         if kind not in KINDS:
             raise ConfigError(f"target.kind={kind!r} unknown; choose one of {KINDS}")
+        weight = float(target_cfg.get("instructed_weight", 0.0))
+        if weight < 0 or (weight > 0 and kind != "segmentation"):
+            raise ConfigError(f"target.instructed_weight={weight}: needs >= 0, and > 0 only with kind='segmentation'")
         if kind == "segmentation":
-            return TargetSpec(kind, wam_cfg.target_dim)
+            if wam_cfg.target_dim <= INSTRUCTED_BOX:
+                raise ConfigError(
+                    f"target.kind='segmentation' needs model target_dim > {INSTRUCTED_BOX} (the toy world's "
+                    f"{len(CLASSES)} classes + the instructed object and box); got {wam_cfg.target_dim}"
+                )
+            return TargetSpec(kind, wam_cfg.target_dim, instructed_weight=weight)
         side = int(target_cfg.image_size)
         common = dict(image_size=(side, side), dtype=target_cfg.dtype, param_dtype=target_cfg.dtype)
         if kind == "dinov2":
@@ -78,15 +95,30 @@ class TargetSpec:
         return float(latent_frames * (e.num_layers * layer + patch))
 
 
-def segmentation_targets(classes: jax.Array, num_classes: int, grid: tuple[int, int]) -> jax.Array:
-    """uint8 class maps ``[B, T', H, W]`` -> stop_gradient class fractions ``[B, T', gh, gw, num_classes]``."""
+def segmentation_targets(
+    classes: jax.Array, num_classes: int, grid: tuple[int, int], instructed_weight: float = 0.0
+) -> jax.Array:
+    """uint8 class maps ``[B, T', H, W]`` -> stop_gradient class fractions ``[B, T', gh, gw, num_classes]``;
+    with ``instructed_weight > 0`` the :data:`INSTRUCTED_OBJECT` / :data:`INSTRUCTED_BOX` fractions are scaled by it."""
     b, t, h, w = classes.shape
     gh, gw = grid
     if h % gh or w % gw:
         raise ValueError(f"class maps {h}x{w} are not a multiple of the token grid {gh}x{gw}")
     onehot = jax.nn.one_hot(classes.astype(jnp.int32), num_classes, dtype=jnp.float32)
     pooled = onehot.reshape(b, t, gh, h // gh, gw, w // gw, num_classes).mean(axis=(3, 5))
+    if instructed_weight > 0:
+        scale = jnp.ones((num_classes,), jnp.float32).at[jnp.array([INSTRUCTED_OBJECT, INSTRUCTED_BOX])]
+        pooled = pooled * scale.set(instructed_weight)
     return jax.lax.stop_gradient(pooled)
+
+
+def mark_instructed(class_map: np.ndarray, instance_map: np.ndarray, target_object: int, target_box: int) -> np.ndarray:
+    """The class map with the instructed object's / box's pixels (instance map) set to
+    :data:`INSTRUCTED_OBJECT` / :data:`INSTRUCTED_BOX`; uint8 ``[..., H, W]``."""
+    out = np.array(class_map, np.uint8)
+    out[instance_map == INSTANCE_CONTAINER0 + target_box] = INSTRUCTED_BOX
+    out[instance_map == INSTANCE_OBJECT0 + target_object] = INSTRUCTED_OBJECT  # an object over a box wins
+    return out
 
 
 class SegmentationIterator:
@@ -94,10 +126,10 @@ class SegmentationIterator:
     mask side files, for pixel frames ``frame_index + offsets`` (clamped to the episode's last frame, as
     the window pads). Its position is the inner iterator's, so checkpoints restore it exactly."""
 
-    def __init__(self, inner, data_config, offsets: np.ndarray):
+    def __init__(self, inner, data_config, offsets: np.ndarray, instructed: bool = False):
         if len(data_config.sources) != 1 or data_config.sources[0].format != "lerobot":
             raise ConfigError("target.kind='segmentation' needs exactly one toy-world LeRobot source in data.sources")
-        self.inner, self.offsets = inner, np.asarray(offsets)
+        self.inner, self.offsets, self.instructed = inner, np.asarray(offsets), instructed
         self.root = data_config.sources[0].path
         self.size = tuple(data_config.image_size)
         info = os.path.join(self.root, "toyworld", "info.json")
@@ -110,7 +142,13 @@ class SegmentationIterator:
     def _classes(self, episode: int) -> np.ndarray:
         path = os.path.join(self.root, "toyworld", "masks", f"episode_{episode:06d}.npz")
         try:
-            maps = np.load(path)["class_map"]
+            with np.load(path) as z:
+                maps = z["class_map"]
+                if self.instructed:
+                    from agra_jax.toyworld.lerobot_writer import read_scene
+
+                    scene = read_scene(self.root, episode)
+                    maps = mark_instructed(maps, z["instance_map"], scene.target_object, scene.target_container)
         except FileNotFoundError as err:
             raise FileNotFoundError(f"segmentation target: {path} missing for episode {episode}") from err
         if tuple(maps.shape[1:]) != self.size:

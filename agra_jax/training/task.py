@@ -97,7 +97,14 @@ class WAMTask:
         # L_video has no gradient and L_agra reaches only the AGRA projector, which the policy never
         # uses: both are dropped, and with them the video pass (head_pass="action_cond"), the target
         # encoder and the VAE encoding of the future frames.
-        self.loss_cfg = self.cfg if self.groups["video"] else self.cfg.replace(lambda_video=0.0, agra=False)
+        # In video_only the head is frozen at its initialisation: L_act would only train the video DiT through a
+        # random head, so it is dropped, and with it the head (and the sigma = 1 pass unless AGRA aligns it).
+        if not self.groups["video"]:
+            self.loss_cfg = self.cfg.replace(lambda_video=0.0, agra=False)
+        elif not self.groups["action"]:
+            self.loss_cfg = self.cfg.replace(lambda_action=0.0)
+        else:
+            self.loss_cfg = self.cfg
         self.vae_cfg = vae_lib.vae_config(config.vae.preset, param_dtype=config.vae.dtype, dtype=config.vae.dtype)
         self.target = TargetSpec.from_config(config.target, self.cfg) if self.loss_cfg.agra else None
         self._check_shapes()
@@ -204,7 +211,9 @@ class WAMTask:
         if self.target is not None:
             grid = latents.shape[2] // self.cfg.video.patch_size[1], latents.shape[3] // self.cfg.video.patch_size[2]
             if self.target.kind == "segmentation":
-                inputs["agra_target"] = segmentation_targets(batch["target_classes"], self.target.dim, grid)
+                inputs["agra_target"] = segmentation_targets(
+                    batch["target_classes"], self.target.dim, grid, self.target.instructed_weight
+                )
             else:
                 encoder = self.target.module()
                 inputs["agra_target"] = build_agra_targets(
@@ -230,7 +239,7 @@ class WAMTask:
             from agra_jax.training.targets import SegmentationIterator
 
             frames = latent_frame_indices(self.data_config.num_frames) * self.data_config.frame_stride
-            return SegmentationIterator(it, self.data_config, frames)
+            return SegmentationIterator(it, self.data_config, frames, instructed=self.target.instructed_weight > 0)
         return it
 
     # ---------------------------------------------------------------- accounting
@@ -249,7 +258,7 @@ class WAMTask:
             n_action, a.hidden_size, a.hidden_size * a.ff_mult, n_ctx=n_tokens, d_ctx=a.cross_attention_dim
         )
         head = a.num_blocks * head_layer
-        action_mult = 3 if self.groups["action"] else 1
+        action_mult = (3 if self.groups["action"] else 1) if self.loss_cfg.lambda_action > 0 else 0
         per_sample = video_fwd * passes * video_mult + (bridge + head) * action_mult
         if self.target is not None and self.target.kind != "segmentation":
             per_sample += self.target.forward_flops(t)
