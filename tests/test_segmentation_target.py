@@ -89,5 +89,7 @@ def test_instructed_weight_is_checked():
         TargetSpec.from_config(Target(kind="dinov2", size="tiny", instructed_weight=1.0), cfg)
     with pytest.raises(ConfigError, match="instructed_weight"):
         TargetSpec.from_config(Target(kind="segmentation", instructed_weight=-1.0), cfg)
+    narrow = cfg.replace(target_dim=INSTRUCTED_BOX)  # room for the classes, not for the two instructed ones
+    assert TargetSpec.from_config(Target(kind="segmentation", instructed_weight=0.0), narrow).dim == INSTRUCTED_BOX
     with pytest.raises(ConfigError, match="target_dim"):
-        TargetSpec.from_config(Target(kind="segmentation"), cfg.replace(target_dim=INSTRUCTED_BOX))
+        TargetSpec.from_config(Target(kind="segmentation", instructed_weight=1.0), narrow)

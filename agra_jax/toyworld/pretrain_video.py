@@ -40,8 +40,8 @@ from collections.abc import Sequence
 MICRO_COSMOS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "micro_cosmos")
 
 
-GROUNDING = 1.0  # lambda_agra of the text-grounding term
-INSTRUCTED_WEIGHT = 4.0  # the instructed object / box fractions in the target, x this (they cover ~1/5 of a token)
+GROUNDING = 2.0  # lambda_agra of the text-grounding term
+INSTRUCTED_WEIGHT = 20.0  # the instructed object / box fractions x this (an object covers ~1/5 of ~2 of 48 tokens)
 
 
 def train_command(

@@ -49,10 +49,11 @@ class TargetSpec:
         if weight < 0 or (weight > 0 and kind != "segmentation"):
             raise ConfigError(f"target.instructed_weight={weight}: needs >= 0, and > 0 only with kind='segmentation'")
         if kind == "segmentation":
-            if wam_cfg.target_dim <= INSTRUCTED_BOX:
+            needed = INSTRUCTED_BOX + 1 if weight > 0 else len(CLASSES)
+            if wam_cfg.target_dim < needed:
                 raise ConfigError(
-                    f"target.kind='segmentation' needs model target_dim > {INSTRUCTED_BOX} (the toy world's "
-                    f"{len(CLASSES)} classes + the instructed object and box); got {wam_cfg.target_dim}"
+                    f"target.kind='segmentation' needs model target_dim >= {needed} (the toy world's {len(CLASSES)}"
+                    f" classes{' + the instructed object and box' if weight else ''}); got {wam_cfg.target_dim}"
                 )
             return TargetSpec(kind, wam_cfg.target_dim, instructed_weight=weight)
         side = int(target_cfg.image_size)
