@@ -342,13 +342,18 @@ def read_ground_truth(root: str | Path, episode_index: int) -> dict[str, np.ndar
         return {k: z[k] for k in ("class_map", "instance_map", "interaction")}
 
 
-def read_scene(root: str | Path, episode_index: int) -> Scene:
-    """The ``Scene`` that re-creates episode ``episode_index`` (``ToyWorldEnv.reset(scene=...)``)."""
+def read_scenes(root: str | Path) -> dict[int, Scene]:
+    """``{episode_index: Scene}`` of every episode of the dataset (one read of ``toyworld/episodes.jsonl``)."""
     path = Path(root) / "toyworld/episodes.jsonl"
     if not path.exists():
         raise WorldError(f"missing toy-world episode file {path}")
-    for line in path.read_text().splitlines():
-        row = json.loads(line)
-        if row["episode_index"] == episode_index:
-            return Scene.from_dict(row["scene"])
-    raise WorldError(f"{path}: no episode {episode_index}")
+    rows = (json.loads(line) for line in path.read_text().splitlines() if line.strip())
+    return {int(row["episode_index"]): Scene.from_dict(row["scene"]) for row in rows}
+
+
+def read_scene(root: str | Path, episode_index: int) -> Scene:
+    """The ``Scene`` that re-creates episode ``episode_index`` (``ToyWorldEnv.reset(scene=...)``)."""
+    scenes = read_scenes(root)
+    if episode_index not in scenes:
+        raise WorldError(f"{Path(root) / 'toyworld/episodes.jsonl'}: no episode {episode_index}")
+    return scenes[episode_index]

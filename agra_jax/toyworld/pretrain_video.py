@@ -149,7 +149,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         workdir = args.workdir or tmp
         kwargs = dict(config=args.config, steps=args.steps, episodes=args.episodes, data_seed=args.data_seed)
-        kwargs["grounding"] = args.grounding
+        kwargs.update(grounding=args.grounding)
         print(pretrain(args.out, seed=args.seed, workdir=workdir, extra=args.set, **kwargs))
 
 

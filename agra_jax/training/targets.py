@@ -108,8 +108,8 @@ def segmentation_targets(
     onehot = jax.nn.one_hot(classes.astype(jnp.int32), num_classes, dtype=jnp.float32)
     pooled = onehot.reshape(b, t, gh, h // gh, gw, w // gw, num_classes).mean(axis=(3, 5))
     if instructed_weight > 0:
-        scale = jnp.ones((num_classes,), jnp.float32).at[jnp.array([INSTRUCTED_OBJECT, INSTRUCTED_BOX])]
-        pooled = pooled * scale.set(instructed_weight)
+        instructed = jnp.array([INSTRUCTED_OBJECT, INSTRUCTED_BOX])
+        pooled = pooled * jnp.ones((num_classes,), jnp.float32).at[instructed].set(instructed_weight)
     return jax.lax.stop_gradient(pooled)
 
 
@@ -130,7 +130,7 @@ class SegmentationIterator:
     def __init__(self, inner, data_config, offsets: np.ndarray, instructed: bool = False):
         if len(data_config.sources) != 1 or data_config.sources[0].format != "lerobot":
             raise ConfigError("target.kind='segmentation' needs exactly one toy-world LeRobot source in data.sources")
-        self.inner, self.offsets, self.instructed = inner, np.asarray(offsets), instructed
+        self.inner, self.offsets = inner, np.asarray(offsets)
         self.root = data_config.sources[0].path
         self.size = tuple(data_config.image_size)
         info = os.path.join(self.root, "toyworld", "info.json")
@@ -138,6 +138,11 @@ class SegmentationIterator:
             raise ConfigError(
                 f"target.kind='segmentation': {self.root} has no toyworld/info.json (not a toy-world set)"
             )
+        self.scenes = None  # {episode: Scene}, read once, when the instructed object and box are marked
+        if instructed:
+            from agra_jax.toyworld.lerobot_writer import read_scenes
+
+            self.scenes = read_scenes(self.root)
 
     @functools.lru_cache(maxsize=512)  # noqa: B019 (one iterator per process; bounded)
     def _classes(self, episode: int) -> np.ndarray:
@@ -145,10 +150,10 @@ class SegmentationIterator:
         try:
             with np.load(path) as z:
                 maps = z["class_map"]
-                if self.instructed:
-                    from agra_jax.toyworld.lerobot_writer import read_scene
-
-                    scene = read_scene(self.root, episode)
+                if self.scenes is not None:
+                    if episode not in self.scenes:
+                        raise ConfigError(f"{self.root}/toyworld/episodes.jsonl: no scene for episode {episode}")
+                    scene = self.scenes[episode]
                     maps = mark_instructed(maps, z["instance_map"], scene.target_object, scene.target_container)
         except FileNotFoundError as err:
             raise FileNotFoundError(f"segmentation target: {path} missing for episode {episode}") from err
