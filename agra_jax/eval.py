@@ -1,5 +1,5 @@
 """Offline evaluation of a checkpoint: action error per horizon step on held-out episodes, and for
-toy-world checkpoints the closed-loop success per split (:func:`agra_jax.toyworld.demo.evaluate`).
+toy-world checkpoints the closed-loop success per split (:func:`agra_jax.demo.recipe.evaluate`).
 
     python -m agra_jax.eval --checkpoint=WORKDIR [--data=DATASET] [--split=id --episodes=8] [--out=DIR]
 
@@ -149,7 +149,7 @@ def evaluate(args: argparse.Namespace, policy=None) -> dict:
     off = report["offline"]["normalized"]
     print(f"offline: normalised MSE {off['mse']:.4f} (per step {np.round(off['mse_per_step'], 4).tolist()})")
     if toy and args.closed_loop_episodes > 0:
-        from agra_jax.toyworld.demo import evaluate as closed_loop
+        from agra_jax.demo.recipe import evaluate as closed_loop
 
         splits = args.splits.split(",") if args.splits else list(policy.config.toyworld.eval_splits)
         report["closed_loop"] = closed_loop(

@@ -7,7 +7,7 @@
 ``instruction_id`` int ``[B]``, ``embodiment_id`` int ``[B]``. ``Da``/``Ds`` are the widest embodiment's
 dims; each row is un-normalised with its own embodiment's statistics and its padded dims are 0.
 Noise is explicit (see ``action_noise_shape`` / ``video_noise_shape``), so results are reproducible
-and comparable with the PyTorch policy (``agra_jax.torch_ref.load_policy``).
+and comparable with the PyTorch policy (``agra_jax.torch_ref.policy.load_policy``).
 """
 
 from __future__ import annotations
@@ -25,9 +25,8 @@ import numpy as np
 from agra_jax.models import vae as vae_lib
 from agra_jax.models.wam import sample_actions
 from agra_jax.models.wam_config import WAMConfig
+from agra_jax.training.checkpoints import ASSETS_FORMAT
 from agra_jax.training.text import hashed_text_table
-
-ASSETS_FORMAT = "agra_jax.policy_assets/1"
 
 
 @dataclasses.dataclass(frozen=True)

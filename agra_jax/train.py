@@ -17,6 +17,8 @@ import sys
 from absl import app, flags
 from ml_collections import config_flags
 
+from agra_jax.demo.recipe import evaluate_demo, prepare_toyworld_data
+
 _CONFIG = config_flags.DEFINE_config_file(
     "config", None, "Training config file (configs/*.py[:args]).", lock_config=True
 )
@@ -51,6 +53,9 @@ def main(argv: list[str]) -> None:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     workdir = os.path.abspath(_WORKDIR.value)
     os.makedirs(workdir, exist_ok=True)
+    toyworld = "toyworld" in config and config.toyworld.enabled
+    if toyworld:  # the demo recipe: generate its dataset and stats into the workdir first
+        prepare_toyworld_data(config, workdir)
     task = build_task(config, workdir)  # validates every field before anything compiles
     if jax.process_index() == 0:
         resolved = config.to_json_best_effort(indent=2)
@@ -60,7 +65,8 @@ def main(argv: list[str]) -> None:
     last = train(config, workdir, task)
     if jax.process_index() == 0:
         print(json.dumps({k: v for k, v in last.items() if v is not None}, indent=None))
-        task.after_training(last)
+        if toyworld:
+            evaluate_demo(config, workdir)
 
 
 def run() -> None:

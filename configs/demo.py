@@ -10,8 +10,8 @@ with another ``model.preset`` pass ``--config.init.video_dit=`` to start it rand
 """
 
 from agra_jax.config_defaults import base_config, parse_arg
-from agra_jax.toyworld.fit_vae import MICRO_VAE
-from agra_jax.toyworld.pretrain_video import MICRO_COSMOS
+from agra_jax.demo.fit_vae import MICRO_VAE
+from agra_jax.demo.pretrain_video import MICRO_COSMOS
 
 
 def get_config(arg: str | None = None):
@@ -36,8 +36,8 @@ def get_config(arg: str | None = None):
     # (goal oracle from entity tokens at 600 x 8: 17.5 % -> 45-52.5 % ID success; demo action loss 0.72 -> 0.58)
     c.model.action_noise_repeats = 4
     c.vae.preset = "micro"
-    c.init.vae = MICRO_VAE  # fitted to toy-world clips (agra_jax.toyworld.fit_vae), as a real run starts from Wan's
-    # pretrained on toy-world video (agra_jax.toyworld.pretrain_video), as a real run starts from Cosmos-Predict2.5
+    c.init.vae = MICRO_VAE  # fitted to toy-world clips (agra_jax.demo.fit_vae), as a real run starts from Wan's
+    # pretrained on toy-world video (agra_jax.demo.pretrain_video), as a real run starts from Cosmos-Predict2.5
     c.init.video_dit = MICRO_COSMOS
     c.vae.dtype = "float32"
     c.target.kind = args.get("target", "segmentation")

@@ -2,7 +2,7 @@
 
     python -m agra_jax.convert to-torch --checkpoint=WORKDIR/checkpoints/STEP --out=DIR \\
         [--dtype=float32|bfloat16] [--video-format=diffusers|nvidia]
-        -> DIR/video_dit/, DIR/vae/, DIR/policy/ (``agra_jax.torch_ref.load_policy(DIR)``)
+        -> DIR/video_dit/, DIR/vae/, DIR/policy/ (``agra_jax.torch_ref.policy.load_policy(DIR)``)
     python -m agra_jax.convert to-torch --src=CONVERTED_DIR --out=DIR [--dtype=...]
         -> a ``to-jax`` directory back to its public PyTorch layout (diffusers / transformers)
     python -m agra_jax.convert to-jax --kind=cosmos|dinov2|siglip|wan_vae --src=PATH --out=DIR \\
@@ -82,7 +82,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(f"--kind={args.kind!r} unknown; choose one of {list(KINDS)}")
         print(to_jax(args.kind, args.src, args.out, _overrides(args.set)))
     elif args.checkpoint:
-        from agra_jax.convert.policy_export import export_policy
+        from agra_jax.policy_export import export_policy
 
         dirs = export_policy(args.checkpoint, args.out, dtype=args.dtype, video_format=args.video_format)
         print(json.dumps(dirs, indent=2))

@@ -23,7 +23,8 @@ from agra_jax.diagnostics.render import save_grid, upsample, write_json
 
 def target_features(passes: Passes, samples: list[Sample]) -> tuple[str, np.ndarray]:
     """``(kind, [B, gh, gw, D])``: the checkpoint's AGRA target on each sample's observed frame."""
-    from agra_jax.training.targets import TargetSpec, segmentation_targets
+    from agra_jax.data.segmentation import segmentation_targets
+    from agra_jax.training.targets import TargetSpec
 
     policy = passes.policy
     spec = TargetSpec.from_config(policy.config.target, policy.cfg)

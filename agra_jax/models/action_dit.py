@@ -36,7 +36,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from agra_jax.flow import tau_bucket
+from agra_jax.models.flow import tau_bucket
 from agra_jax.models.layers import attention, dense, layer_norm, remat_policy, timestep_sinusoid
 from agra_jax.models.wam_config import ActionDiTConfig
 

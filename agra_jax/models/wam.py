@@ -33,7 +33,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from agra_jax import flow, losses
+from agra_jax.models import flow, losses
 from agra_jax.models.action_dit import ActionDiT
 from agra_jax.models.bridge import Bridge
 from agra_jax.models.projector import AGRAProjector

@@ -30,6 +30,8 @@ import orbax.checkpoint as ocp
 from orbax.checkpoint import type_handlers
 
 REPLICA_PARALLEL_MIN_SLICE_BYTES = 1 << 20
+# The ``stats`` item's format: the policy assets (vocabulary, shapes, per-embodiment normalisation).
+ASSETS_FORMAT = "agra_jax.policy_assets/1"
 
 
 def _register_array_handler() -> None:

@@ -6,7 +6,7 @@ anything compiles, and provides what the loop needs (see :func:`agra_jax.trainin
 * ``loss_fn(params, frozen, batch, rng)``: uint8 video -> frozen VAE -> normalised latents; frozen
   target encoder on the first pixel frame of each latent frame -> AGRA targets; ``instruction_id`` ->
   text rows; then :func:`agra_jax.models.wam.compute_loss`;
-* ``data_iterator``, ``flops_per_step``, ``load_initial_params``, ``stats``, ``after_training``.
+* ``data_iterator``, ``flops_per_step``, ``load_initial_params``, ``stats``.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from agra_jax.data.segmentation import SegmentationIterator, segmentation_targets
 from agra_jax.models import vae as vae_lib
 from agra_jax.models.agra_targets import build_agra_targets, latent_frame_indices
 from agra_jax.models.video_dit_config import ConfigError
@@ -24,7 +25,7 @@ from agra_jax.models.wam import WorldActionModel, _dummy_inputs, compute_loss
 from agra_jax.models.wam_config import WAMConfig, variant
 from agra_jax.training import flops as flops_lib
 from agra_jax.training.optim import trainable_groups
-from agra_jax.training.targets import TargetSpec, segmentation_targets
+from agra_jax.training.targets import TargetSpec
 
 log = logging.getLogger("agra_jax.train")
 
@@ -78,11 +79,6 @@ class WAMTask:
         from agra_jax.data.config import DataConfig
 
         self.config, self.workdir = config, workdir
-        self.toyworld = "toyworld" in config and config.toyworld.enabled
-        if self.toyworld:
-            from agra_jax.toyworld.demo import prepare_toyworld_data
-
-            prepare_toyworld_data(config, workdir)
         data = config.data.to_dict()
         data["stats_path"] = _sub(data["stats_path"], workdir)
         data["sources"] = [dict(s, path=_sub(s["path"], workdir)) for s in data["sources"]]
@@ -116,7 +112,7 @@ class WAMTask:
         """What inference needs besides weights: vocabulary, shapes and per-embodiment normalisation."""
         from agra_jax.data.normalize import load_stats
         from agra_jax.data.pipeline import open_mixture
-        from agra_jax.policy import ASSETS_FORMAT
+        from agra_jax.training.checkpoints import ASSETS_FORMAT
 
         mix = open_mixture(self.data_config)
         embodiments = []
@@ -236,8 +232,6 @@ class WAMTask:
             seed=self.config.train.seed,
         )
         if self.target is not None and self.target.kind == "segmentation":
-            from agra_jax.training.targets import SegmentationIterator
-
             frames = latent_frame_indices(self.data_config.num_frames) * self.data_config.frame_stride
             return SegmentationIterator(it, self.data_config, frames, instructed=self.target.instructed_weight > 0)
         return it
@@ -263,12 +257,6 @@ class WAMTask:
         if self.target is not None and self.target.kind != "segmentation":
             per_sample += self.target.forward_flops(t)
         return float(per_sample * global_batch)
-
-    def after_training(self, last: dict) -> None:
-        if self.toyworld:
-            from agra_jax.toyworld.demo import evaluate_demo
-
-            evaluate_demo(self.config, self.workdir)
 
 
 def build_task(config, workdir: str) -> WAMTask:

@@ -1,1 +1,0 @@
-"""Launch helpers (multi-host scripts)."""

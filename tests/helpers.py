@@ -1,0 +1,90 @@
+"""Helpers the tests share (importable as ``tests.helpers``); fixtures live in ``tests/conftest.py``."""
+
+import functools
+import importlib.util
+import pathlib
+
+import numpy as np
+
+from agra_jax.policy import load_policy as _load_policy
+from agra_jax.policy import resolve_checkpoint
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+def rel_err(ours, ref) -> float:
+    """Relative Frobenius error ``||ours - ref|| / ||ref||`` in float64."""
+    ours = np.asarray(ours, np.float64)
+    ref = np.asarray(ref, np.float64)
+    assert ours.shape == ref.shape, f"shape {ours.shape} != reference {ref.shape}"
+    return float(np.linalg.norm(ours - ref) / max(np.linalg.norm(ref), 1e-30))
+
+
+def config_file(name: str, arg: str = ""):
+    """``configs/<name>.py``'s ``get_config(arg)`` (the file the CLI's ``--config`` loads)."""
+    path = REPO / "configs" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"cfg_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.get_config(arg)
+
+
+def demo_token_grid() -> tuple[int, int]:
+    """Video-token grid ``(rows, cols)`` of one ``configs/demo.py`` frame: image / VAE compression / patch."""
+    from agra_jax.models.agra_targets import video_token_grid
+    from agra_jax.models.vae import vae_config
+    from agra_jax.models.wam_config import wam_config
+
+    cfg = config_file("demo")
+    _, ph, pw = wam_config(cfg.model.preset).video.patch_size
+    assert ph == pw, "square patches"
+    return video_token_grid(*cfg.data.image_size, vae_config(cfg.vae.preset).spatial_compression, ph)
+
+
+def vae_init_config(vae_path: str):
+    """The config fields ``training.frozen.vae_params`` reads: ``init.vae`` (``""``: random init), fp32."""
+    import ml_collections
+
+    config = ml_collections.ConfigDict({"init": {"vae": vae_path}, "vae": {"dtype": "float32"}})
+    config.train = {"seed": 0}
+    return config
+
+
+def demo_config(**train):
+    """The CPU demo config shrunk for tests (few episodes and steps)."""
+    cfg = config_file("demo")
+    cfg.toyworld.episodes = 6
+    cfg.toyworld.eval_episodes = 1
+    cfg.train.num_steps = 4
+    cfg.train.batch_size = 8
+    cfg.mesh.data = 2  # a sharded run on 2 of the 8 fake devices (8 simulated devices cost ~5x per step)
+    cfg.train.log_every = 2
+    cfg.train.checkpoint_every = 4
+    cfg.train.async_checkpoint = False
+    cfg.train.tensorboard = False
+    cfg.train.fast_compile = True
+    cfg.train.compilation_cache = ""  # the test session configures its own cache
+    cfg.vae.preset = "micro"
+    for key, value in train.items():
+        setattr(cfg.train, key, value)
+    return cfg
+
+
+def build_demo_task(cfg, workdir: str):
+    """What ``python -m agra_jax.train`` does before training a toy-world config: the demo's data, then the task."""
+    from agra_jax.demo.recipe import prepare_toyworld_data
+    from agra_jax.training.task import build_task
+
+    if "toyworld" in cfg and cfg.toyworld.enabled:
+        prepare_toyworld_data(cfg, workdir)
+    return build_task(cfg, workdir)
+
+
+@functools.lru_cache(maxsize=2)
+def _cached_policy(step_dir: str):
+    return _load_policy(step_dir)
+
+
+def demo_policy(checkpoint: str):
+    """``load_policy`` with a per-session cache keyed by the resolved step directory (it compiles the VAE init)."""
+    return _cached_policy(resolve_checkpoint(checkpoint))
