@@ -102,6 +102,15 @@ class DataConfig:
             for key, mode in s.norm:
                 if mode not in NORM_MODES:
                     fail(f"sources[{i}].norm[{key}]", f"{mode!r} not in {NORM_MODES}")
+        by_id: dict[int, int] = {}  # one embodiment id, one normalisation: the policy's assets are keyed by the id
+        for i, s in enumerate(self.sources):
+            j = by_id.setdefault(self.embodiment_id(i), i)
+            if j != i:
+                fail(
+                    f"sources[{i}].embodiment_id",
+                    f"sources {self.sources[j].name!r} and {s.name!r} share embodiment_id {self.embodiment_id(i)} "
+                    "(-1 means the source's position); give each source its own id",
+                )
         if self.num_frames < 1:
             fail("num_frames", f"must be >= 1, got {self.num_frames}")
         if self.frame_stride < 1:
