@@ -73,7 +73,7 @@ class OpenpiPolicyServer:
         given = request.headers.get("Authorization", "")
         if key is not None and not hmac.compare_digest(given.encode(), f"Api-Key {key}".encode()):
             return connection.respond(401, "missing or wrong 'Authorization: Api-Key <key>' header\n")
-        if len(self._server.all_connections) > self.limits.max_connections:
+        if len(self._server.handler_tasks) > self.limits.max_connections:  # open or opening, this one included
             log.warning("refused a connection: --max_connections=%d reached", self.limits.max_connections)
             return connection.respond(503, f"server busy: {self.limits.max_connections} connections open\n")
         return None

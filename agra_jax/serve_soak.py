@@ -12,6 +12,7 @@ latency, with p50/p99 latency per action chunk at batch 1.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
@@ -121,11 +122,12 @@ class _OpenpiDriver:
     after the server closed the connection."""
 
     def __init__(self, port: int):
-        self.uri, self.ws = f"ws://127.0.0.1:{port}", None
+        self.uri, self.ws, self.stack = f"ws://127.0.0.1:{port}", None, contextlib.ExitStack()
 
     def ready(self) -> None:
         if self.ws is None:
-            self.ws = ws_client.connect(self.uri, compression=None, max_size=None, open_timeout=60)
+            connect = ws_client.connect(self.uri, compression=None, max_size=None, open_timeout=60)
+            self.ws = self.stack.enter_context(connect)
             unpackb(self.ws.recv())  # the metadata
 
     def send(self, body: bytes) -> tuple[int, str, np.ndarray | None]:
@@ -134,7 +136,7 @@ class _OpenpiDriver:
             self.ws.send(body)
             reply = self.ws.recv()
         except ConnectionClosed as err:
-            self.ws.close()
+            self.stack.close()
             self.ws = None
             frame = err.rcvd or err.sent
             return (1009 if frame and frame.code == 1009 else 0), str(err), None
@@ -144,8 +146,7 @@ class _OpenpiDriver:
         return 200, "", unpackb(reply)["actions"]
 
     def close(self) -> None:
-        if self.ws is not None:
-            self.ws.close()
+        self.stack.close()
 
 
 DRIVERS = {"http": _HTTPDriver, "openpi": _OpenpiDriver}
@@ -167,7 +168,6 @@ def soak(
     requests: int = 40,
     bad_fraction: float = 0.2,
     deadline_s: float = 600.0,
-    seed: int = 0,
 ) -> dict:
     """Run the soak through ``protocol`` on a fresh loopback server around ``served``; returns the report
     (``failures`` lists every wrong answer; empty means all good and bad requests were answered right)."""
@@ -183,14 +183,14 @@ def soak(
     rss_before, peak_before = _rss_mb(), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**10
 
     def client(c: int) -> None:
-        rng, driver, n_bad = np.random.default_rng(seed * 1000 + c), DRIVERS[protocol](server.port), 0
+        driver, n_bad = DRIVERS[protocol](server.port), 0
         try:
             for i in range(requests):
                 if time.monotonic() > t_end:
                     with lock:
                         failures.append(f"client {c}: deadline reached after {i} requests")
                     return
-                if rng.random() < bad_fraction:
+                if int((i + 1) * bad_fraction) > int(i * bad_fraction):  # evenly spread
                     kind, n_bad = kinds[(c + n_bad * clients) % len(kinds)], n_bad + 1  # the clients share the kinds
                     status, message, _ = driver.send(reqs.bad[kind])
                     problem = _check(kind, protocol, status, message)
