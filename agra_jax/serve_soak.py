@@ -25,10 +25,11 @@ import websockets.sync.client as ws_client
 from websockets.exceptions import ConnectionClosed
 
 from agra_jax.policy import load_policy
-from agra_jax.serve import PROTOCOLS, make_server
 from agra_jax.serve_client import PolicyClient, PolicyServerError, packb, unpackb
+from agra_jax.serve_http import HTTPPolicyServer
 from agra_jax.serve_keymap import ObsMap
 from agra_jax.serve_limits import Limits
+from agra_jax.serve_openpi import OpenpiPolicyServer
 from agra_jax.serve_policy import ServedPolicy
 
 SEEDS = (11, 12, 13)
@@ -150,6 +151,10 @@ class _OpenpiDriver:
 
 
 DRIVERS = {"http": _HTTPDriver, "openpi": _OpenpiDriver}
+SERVERS = {  # a loopback server on a free port; openpi with the policy's own keys (so requests carry a seed)
+    "http": lambda served: HTTPPolicyServer(served, "127.0.0.1", 0),
+    "openpi": lambda served: OpenpiPolicyServer(served, ObsMap(), "127.0.0.1", 0),
+}
 
 
 def _check(kind: str, protocol: str, status: int, message: str) -> str | None:
@@ -172,7 +177,7 @@ def soak(
     """Run the soak through ``protocol`` on a fresh loopback server around ``served``; returns the report
     (``failures`` lists every wrong answer; empty means all good and bad requests were answered right)."""
     reqs = _Requests(served)
-    server = make_server(served, protocol, "127.0.0.1", 0, obs_map=ObsMap() if protocol == "openpi" else None)
+    server = SERVERS[protocol](served)
     thread = threading.Thread(target=server.serve, daemon=True)
     thread.start()
     if protocol == "openpi":
@@ -257,18 +262,19 @@ def in_process_latency(served: ServedPolicy, n: int = 50) -> dict:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m agra_jax.serve_soak", description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", required=True)
-    p.add_argument("--protocol", default=",".join(PROTOCOLS), help="comma-separated, of " + ", ".join(PROTOCOLS))
+    p.add_argument("--protocol", default=",".join(SERVERS), help="comma-separated, of " + ", ".join(SERVERS))
     p.add_argument("--clients", type=int, default=8)
     p.add_argument("--requests", type=int, default=40, help="per client")
     p.add_argument("--bad_fraction", type=float, default=0.2)
+    p.add_argument("--sequential", type=int, default=100, help="requests of the latency-only runs (one client)")
     p.add_argument("--deadline", type=float, default=900.0, help="seconds per protocol")
     Limits.add_arguments(p)
     p.set_defaults(max_bytes=2 << 20, max_elements=1 << 20, max_connections=64)
     args = p.parse_args(argv)
     served = ServedPolicy(load_policy(args.checkpoint), Limits.from_args(args))
-    reports = [in_process_latency(served)]
+    reports = [in_process_latency(served, args.sequential)]
     for protocol in args.protocol.split(","):
-        reports.append(soak(served, protocol, 1, 50, 0.0, args.deadline))  # sequential: latency alone
+        reports.append(soak(served, protocol, 1, args.sequential, 0.0, args.deadline))  # latency alone
         reports.append(soak(served, protocol, args.clients, args.requests, args.bad_fraction, args.deadline))
     for r in reports:
         print(json.dumps(r))

@@ -4,6 +4,9 @@
 connection that stays usable, oversized frames, the API key, the connection cap and the idle timeout; the
 actions equal to an in-process ``load_policy`` call with the same seed."""
 
+import socket
+import threading
+import time
 import urllib.request
 
 import numpy as np
@@ -17,6 +20,7 @@ from openpi_client.runtime import environment, runtime  # noqa: E402
 from openpi_client.runtime.agents import policy_agent  # noqa: E402
 from websockets.exceptions import ConnectionClosed, InvalidStatus  # noqa: E402
 
+from agra_jax.serve import main as serve_main  # noqa: E402
 from agra_jax.serve_keymap import ObsMap  # noqa: E402
 
 # openpi-client 0.1.2 calls websockets' connect() outside a context manager (deprecated in websockets 14+)
@@ -159,3 +163,28 @@ def test_api_key_health_connection_cap_and_idle_timeout(demo_checkpoint):
             client._ws.recv(timeout=10)
         assert client._ws.close_code == 1000 and "idle_timeout" in client._ws.close_reason
         assert _client(server, api_key="s3cret").infer(_libero(req))["actions"].ndim == 2
+
+
+def test_cli_serves_a_libero_client(demo_checkpoint):
+    with socket.socket() as s:  # a free port for the CLI
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    argv = [f"--checkpoint={demo_checkpoint}", "--protocol=openpi", "--obs_map=libero", f"--port={port}"]
+    thread = threading.Thread(target=serve_main, args=([*argv, "--max_batch=1", "--max_requests=1"],), daemon=True)
+    thread.start()
+    policy = demo_policy(demo_checkpoint)
+    req, _, emb = example(policy)
+    deadline = time.monotonic() + 120
+    while True:  # the CLI loads and compiles before it listens
+        try:
+            client = websocket_client_policy.WebsocketClientPolicy("127.0.0.1", port)
+            break
+        except OSError:
+            assert time.monotonic() < deadline and thread.is_alive(), "the CLI did not start listening"
+            time.sleep(0.5)
+    assert client.get_server_metadata()["batch_sizes"] == [1]
+    assert client.infer(_libero(req))["actions"].shape == (policy.cfg.action.action_horizon, emb.action_dim)
+    thread.join(timeout=30)
+    assert not thread.is_alive(), "--max_requests=1 did not stop the CLI"
+    with pytest.raises(SystemExit):
+        serve_main([f"--checkpoint={demo_checkpoint}", "--obs_map=libero"])  # an openpi flag with --protocol=http
