@@ -71,10 +71,13 @@ def main(argv: list[str] | None = None) -> None:
     given = sorted(k for k in ("obs_map", "embodiment", "default_instruction") if getattr(args, k) is not None)
     if args.protocol != "openpi" and given:
         p.error(f"--{', --'.join(given)} apply to --protocol=openpi only")
-    obs_map = None
-    if args.protocol == "openpi":
-        obs_map = ObsMap.load(args.obs_map, _embodiment(args.embodiment), args.default_instruction)
-    limits = Limits.from_args(args)
+    try:
+        limits = Limits.from_args(args)
+        obs_map = None
+        if args.protocol == "openpi":
+            obs_map = ObsMap.load(args.obs_map, _embodiment(args.embodiment), args.default_instruction)
+    except (ValueError, OSError) as err:  # a bad limit, map file or map
+        p.error(str(err))
     try:
         loopback = ipaddress.ip_address(args.host).is_loopback
     except ValueError:

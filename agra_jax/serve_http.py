@@ -25,6 +25,7 @@ from agra_jax.serve_policy import ServedPolicy
 
 log = logging.getLogger("agra_jax.serve")
 CHUNK = 1 << 16
+UNAUTHORIZED = "missing or wrong 'Authorization: Api-Key <key>' header"
 LINGER_S = 2.0  # after refusing a body unread: drain (and discard) it this long so the client reads the answer
 
 
@@ -116,27 +117,25 @@ class _Handler(BaseHTTPRequestHandler):
         log.info("%s %s -> %d in %.1f ms%s", self.command, self.path, status, latency,
                  f" ({payload['error']})" if "error" in payload else "")  # fmt: skip
 
-    def _authorized(self, t0: float) -> bool:
+    def _authorized(self) -> bool:
         key = self.server.api_key
         given = self.headers.get("Authorization", "")
-        if key is None or hmac.compare_digest(given.encode(), f"Api-Key {key}".encode()):
-            return True
-        self._reply(401, {"error": "missing or wrong 'Authorization: Api-Key <key>' header"}, t0)
-        return False
+        return key is None or hmac.compare_digest(given.encode(), f"Api-Key {key}".encode())
 
     def do_GET(self) -> None:  # noqa: N802
         t0 = time.perf_counter()
         if self.path == "/healthz":
             self._reply(200, {"ok": True}, t0)
-        elif not self._authorized(t0):
-            return
+        elif not self._authorized():
+            self._reply(401, {"error": UNAUTHORIZED}, t0)
         elif self.path == "/metadata":
             self._reply(200, self.server.served.metadata(), t0)
         else:
             self._reply(404, {"error": f"unknown path {self.path}; use GET /healthz, /metadata or POST /infer"}, t0)
 
     def _body(self, n: int, t0: float) -> bytes | None:
-        """Read ``n`` bytes within ``read_timeout`` of the request's start (``None``: answered 408)."""
+        """Read ``n`` bytes within ``read_timeout`` of the request's start (``None``: answered 408, or the
+        client left)."""
         deadline, parts, left = t0 + self.server.limits.read_timeout, [], n
         try:
             while left:
@@ -145,8 +144,9 @@ class _Handler(BaseHTTPRequestHandler):
                     raise TimeoutError
                 self.connection.settimeout(remaining)
                 part = self.rfile.read1(min(left, CHUNK))
-                if not part:
-                    raise ConnectionError("client closed the connection mid-body")
+                if not part:  # the client went away mid-body: nobody to answer
+                    self.close_connection = True
+                    return None
                 parts.append(part)
                 left -= len(part)
         except TimeoutError:
@@ -157,9 +157,12 @@ class _Handler(BaseHTTPRequestHandler):
         self.connection.settimeout(self.server.limits.read_timeout)
         return b"".join(parts)
 
-    def _linger(self) -> None:
-        """Half-close, then discard what the client still sends for ``LINGER_S`` (an unread body would make
-        the kernel reset the connection before the client reads the error)."""
+    def _refuse_unread(self, status: int, message: str, t0: float) -> None:
+        """Answer a POST without reading its body, then close: half-close and discard what the client still
+        sends for ``LINGER_S`` (an unread body would make the kernel reset the connection before the client
+        reads the answer, or be parsed as the next request)."""
+        self.close_connection = True
+        self._reply(status, {"error": message}, t0)
         self.wfile.flush()
         deadline, scratch = time.perf_counter() + LINGER_S, bytearray(CHUNK)
         try:
@@ -173,10 +176,11 @@ class _Handler(BaseHTTPRequestHandler):
 
     def do_POST(self) -> None:  # noqa: N802
         t0 = time.perf_counter()
-        if not self._authorized(t0):
+        if not self._authorized():
+            self._refuse_unread(401, UNAUTHORIZED, t0)
             return
         if self.path != "/infer":
-            self._reply(404, {"error": f"unknown path {self.path}; POST /infer"}, t0)
+            self._refuse_unread(404, f"unknown path {self.path}; POST /infer", t0)
             return
         try:
             n = int(self.headers.get("Content-Length", "0"))
@@ -184,10 +188,8 @@ class _Handler(BaseHTTPRequestHandler):
             n = -1
         max_bytes = self.server.limits.max_bytes
         if n <= 0 or n > max_bytes:
-            self.close_connection = True  # the body (if any) is not read
             message = f"body of {n} bytes exceeds --max_bytes={max_bytes}" if n > 0 else "missing or empty body"
-            self._reply(413 if n > 0 else 400, {"error": message}, t0)
-            self._linger()
+            self._refuse_unread(413 if n > 0 else 400, message, t0)
             return
         body = self._body(n, t0)
         if body is None:

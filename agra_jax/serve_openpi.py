@@ -7,8 +7,8 @@ units), "server_timing": {"infer_ms", "queue_ms", "prev_total_ms"}}``. A refused
 answered with a text frame ``"<RequestError|TooLarge|ServerError> (<status>): <message>"`` (openpi-client
 raises it as ``RuntimeError``) and the connection stays open. A frame over ``max_bytes`` closes the connection
 with code 1009 and the reason. ``GET /healthz`` answers ``OK``; with an API key every websocket must send
-``Authorization: Api-Key <key>`` (401 otherwise). More than ``max_connections`` connections get 503; one
-silent for ``idle_timeout`` seconds is closed (1000, with the reason).
+``Authorization: Api-Key <key>`` (401 otherwise). A connection beyond ``max_connections`` is closed at once
+(1013, "server busy"); one silent for ``idle_timeout`` seconds is closed (1000, with the reason).
 """
 
 from __future__ import annotations
@@ -48,14 +48,17 @@ class OpenpiPolicyServer:
         embodiments = list(served.policy.embodiments.values())
         if self.obs_map.embodiment is None and len(embodiments) == 1:  # openpi clients never name one
             self.obs_map = ObsMap(**{**self.obs_map.describe(), "embodiment": embodiments[0].name})
+        known = {e.name for e in embodiments} | {e.embodiment_id for e in embodiments}
+        if self.obs_map.embodiment is not None and self.obs_map.embodiment not in known:
+            names = {e.name: e.embodiment_id for e in embodiments}
+            raise ValueError(f"--embodiment {self.obs_map.embodiment!r} is not the policy's; known (name: id) {names}")
         self.sock = socket.create_server((host, port))
         self.pool = ThreadPoolExecutor(self.limits.workers, thread_name_prefix="agra-serve-openpi")
-        self.requests = 0
+        self.requests, self.active = 0, 0
         self.max_requests: int | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
         self._ready = threading.Event()
-        self._server = None
 
     @property
     def port(self) -> int:
@@ -73,22 +76,26 @@ class OpenpiPolicyServer:
         given = request.headers.get("Authorization", "")
         if key is not None and not hmac.compare_digest(given.encode(), f"Api-Key {key}".encode()):
             return connection.respond(401, "missing or wrong 'Authorization: Api-Key <key>' header\n")
-        if len(self._server.handler_tasks) > self.limits.max_connections:  # open or opening, this one included
-            log.warning("refused a connection: --max_connections=%d reached", self.limits.max_connections)
-            return connection.respond(503, f"server busy: {self.limits.max_connections} connections open\n")
         return None
 
     def _infer(self, message: bytes) -> dict:
         return self.served.infer(self.obs_map.apply(decode(message, self.limits)))
 
     async def _handler(self, ws: ServerConnection) -> None:
+        self.active += 1  # on the event loop thread only
         try:
+            if self.active > self.limits.max_connections:
+                log.warning("refused %s: --max_connections=%d reached", ws.remote_address, self.limits.max_connections)
+                await ws.close(1013, f"server busy: {self.limits.max_connections} connections open")
+                return
             await ws.send(packb(self.metadata()))
             await self._answer(ws)
         except ConnectionClosed as err:
             frame = err.sent or err.rcvd
             if frame is not None and frame.code not in (1000, 1001):
                 log.warning("closed %s: %s", ws.remote_address, err)  # e.g. 1009: a frame over --max_bytes
+        finally:
+            self.active -= 1
 
     async def _answer(self, ws: ServerConnection) -> None:
         """Answer observations until the client closes or stays silent for ``idle_timeout``."""
@@ -138,8 +145,7 @@ class OpenpiPolicyServer:
             max_queue=2,  # frames buffered per connection; then the socket is not read
             open_timeout=lim.read_timeout,
             close_timeout=lim.read_timeout,
-        ) as server:
-            self._server = server
+        ):
             self._ready.set()
             await self._stop.wait()
 

@@ -121,9 +121,10 @@ def test_malformed_and_heavy_requests_are_refused_and_server_survives(served):
     for body, status, fragment in cases.values():
         _expect(client, body, status, fragment)
     assert f"must be [{emb.state_dim}]" in _message(client, cases["state wider"][0])  # the check and message agree
-    with pytest.raises(PolicyServerError) as err:
-        client._request("GET", "/nope")
-    assert err.value.status == 404
+    for method, body in (("GET", None), ("POST", packb(req))):
+        with pytest.raises(PolicyServerError) as err:
+            client._request(method, "/nope", body)
+        assert err.value.status == 404
     assert client.infer(req, seed=1)["actions"].shape[-1] == emb.action_dim  # still serving
 
 

@@ -21,6 +21,7 @@ from openpi_client.runtime.agents import policy_agent  # noqa: E402
 from websockets.exceptions import ConnectionClosed, InvalidStatus  # noqa: E402
 
 from agra_jax.serve import main as serve_main  # noqa: E402
+from agra_jax.serve import make_server  # noqa: E402
 from agra_jax.serve_keymap import ObsMap  # noqa: E402
 
 # openpi-client 0.1.2 calls websockets' connect() outside a context manager (deprecated in websockets 14+)
@@ -157,7 +158,7 @@ def test_api_key_health_connection_cap_and_idle_timeout(demo_checkpoint):
                 _client(server, api_key=key)
         client = _client(server, api_key="s3cret")
         assert client.infer(_libero(req))["actions"].ndim == 2
-        with pytest.raises(InvalidStatus, match="503"):  # --max_connections=1
+        with pytest.raises(ConnectionClosed, match="1013.*server busy"):  # --max_connections=1
             _client(server, api_key="s3cret")
         with pytest.raises(ConnectionClosed):  # the server closes it after 1 s of silence
             client._ws.recv(timeout=10)
@@ -186,5 +187,8 @@ def test_cli_serves_a_libero_client(demo_checkpoint):
     assert client.infer(_libero(req))["actions"].shape == (policy.cfg.action.action_horizon, emb.action_dim)
     thread.join(timeout=30)
     assert not thread.is_alive(), "--max_requests=1 did not stop the CLI"
-    with pytest.raises(SystemExit):
-        serve_main([f"--checkpoint={demo_checkpoint}", "--obs_map=libero"])  # an openpi flag with --protocol=http
+    for bad in (["--obs_map=libero"], ["--protocol=openpi", "--obs_map=nope"], ["--max_batch=0"]):
+        with pytest.raises(SystemExit):  # an openpi flag with http, an unknown map, a bad limit: usage errors
+            serve_main([f"--checkpoint={demo_checkpoint}", *bad])
+    with pytest.raises(ValueError, match="--embodiment 'mars_rover' is not the policy's"):
+        make_server(served_policy(demo_checkpoint), "openpi", "127.0.0.1", 0, obs_map=ObsMap(embodiment="mars_rover"))
