@@ -61,7 +61,7 @@ def offline_errors(policy, step_dir: str, data: str, *, episodes: int, window_st
     normalizer = _action_normalizer(policy, step_dir, source)
     k = policy.cfg.action.action_horizon
     size = tuple(policy.image_size)
-    resize_mode = policy.config.data.get("resize_mode", "stretch")
+    resize_mode = policy.resize_mode  # as training resized (the run's data.resize_mode)
 
     windows = []
     n_eps = source.num_episodes if episodes <= 0 else min(episodes, source.num_episodes)

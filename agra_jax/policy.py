@@ -2,7 +2,8 @@
 
 ``policy.sample_actions(obs, *, action_noise, video_noise) -> actions [B, K, Da]`` (un-normalised)
 
-``obs``: ``image`` uint8 ``[B, H, W, 3]`` (resized to the training resolution when it differs),
+``obs``: ``image`` uint8 ``[B, H, W, 3]`` (resized to the training resolution, as training resized its videos:
+the run's ``data.resize_mode``),
 ``state`` float32 ``[B, Ds]`` (raw units of the embodiment), ``instruction`` (list of B strings) or
 ``instruction_id`` int ``[B]``, ``embodiment_id`` int ``[B]``. ``Da``/``Ds`` are the widest embodiment's
 dims; each row is un-normalised with its own embodiment's statistics and its padded dims are 0.
@@ -22,11 +23,11 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from agra_jax.data.hashed_text import hashed_text_table
 from agra_jax.models import vae as vae_lib
 from agra_jax.models.wam import sample_actions
 from agra_jax.models.wam_config import WAMConfig
 from agra_jax.training.checkpoints import ASSETS_FORMAT
-from agra_jax.training.text import hashed_text_table
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,6 +91,7 @@ class Policy:
         self.text_table = jnp.asarray(text_table, jnp.float32)
         self.instructions = list(assets["instructions"])
         self.image_size = tuple(assets["image_size"])
+        self.resize_mode = assets.get("resize_mode", "stretch")  # the run's data.resize_mode (older assets: stretch)
         self.latent_grid = tuple(assets["latent_grid"])
         self.embodiments = {e.embodiment_id: e for e in map(EmbodimentAssets.from_json, assets["embodiments"])}
         self.state_dim = max(e.state_dim for e in self.embodiments.values())
@@ -143,7 +145,7 @@ class Policy:
         if tuple(image.shape[1:3]) != self.image_size:
             from agra_jax.data.video import resize
 
-            image = resize(image, self.image_size)
+            image = resize(image, self.image_size, self.resize_mode)
         emb = np.asarray(obs["embodiment_id"], np.int32).reshape(-1)
         bad = sorted(set(emb.tolist()) - set(self.embodiments))
         if bad or len(emb) != b:
@@ -226,20 +228,47 @@ class Policy:
         return self.unnormalize(normalized, obs["embodiment_id"])
 
 
-def load_policy(checkpoint: str) -> Policy:
-    """Build the policy from a training checkpoint (step dir or workdir), in this one process."""
-    from agra_jax.config_defaults import saved_config
-    from agra_jax.training.checkpoints import restore_params
-    from agra_jax.training.frozen import vae_params
-    from agra_jax.training.task import wam_config_from
-    from agra_jax.training.text import load_text_table
+# The inputs a policy reads again besides the checkpoint (verified against the checkpoint's fingerprints).
+POLICY_INPUTS = ("init.vae", "text.path")
 
-    step_dir = resolve_checkpoint(checkpoint)
+
+def restore_policy_inputs(step_dir: str) -> dict[str, Any]:
+    """Everything a policy needs from checkpoint step dir ``step_dir``, checked: ``params``, ``config_json`` (as
+    saved), ``config`` (laid over today's base), ``cfg`` (WAMConfig), ``assets``, ``vae_cfg``, ``vae_params`` and
+    ``text_table`` -- the VAE and text cache only after their files are verified to be the ones training used."""
+    from agra_jax.config.saved import saved_config
+    from agra_jax.config.typed import wam_config_from
+    from agra_jax.data.text import load_text_table
+    from agra_jax.training.checkpoints import restore_params
+    from agra_jax.training.fingerprints import run_inputs, verify
+    from agra_jax.training.frozen import vae_params
+
     params, config_json, assets = restore_params(step_dir)
     if assets.get("format") != ASSETS_FORMAT:
-        raise ValueError(f"{step_dir}/stats is not a policy asset file (format {assets.get('format')!r})")
+        raise ValueError(
+            f"{step_dir}/stats holds no policy assets (format {assets.get('format')!r}, want {ASSETS_FORMAT})"
+        )
     config = saved_config(config_json)  # fields newer than the checkpoint take their defaults
+    inputs = {k: v for k, v in run_inputs(config, "", target=False).items() if k in POLICY_INPUTS}
+    verify(assets.get("fingerprints"), inputs, f"checkpoint {step_dir}")
     cfg = wam_config_from(config)
     vae_cfg = vae_lib.vae_config(config.vae.preset, param_dtype=config.vae.dtype, dtype=config.vae.dtype)
-    table = load_text_table(config.text, assets["instructions"])
-    return Policy(cfg, params, vae_cfg, vae_params(config, vae_cfg), table, assets, config)
+    table = load_text_table(config.text, assets["instructions"], allow_random=config.init.allow_random)
+    return {
+        "step_dir": step_dir,
+        "params": params,
+        "config_json": config_json,
+        "config": config,
+        "cfg": cfg,
+        "assets": assets,
+        "vae_cfg": vae_cfg,
+        "vae_params": vae_params(config, vae_cfg),
+        "text_table": table,
+    }
+
+
+def load_policy(checkpoint: str) -> Policy:
+    """Build the policy from a training checkpoint (step dir or workdir), in this one process."""
+    ck = restore_policy_inputs(resolve_checkpoint(checkpoint))
+    args = ("cfg", "params", "vae_cfg", "vae_params", "text_table", "assets", "config")
+    return Policy(*(ck[k] for k in args))

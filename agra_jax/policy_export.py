@@ -41,42 +41,22 @@ def _check_items(step_dir: str) -> None:
 
 
 def load_checkpoint(checkpoint: str) -> dict[str, Any]:
-    """Everything the policy needs from a checkpoint, validated: params (numpy), configs, assets, VAE, text."""
-    from agra_jax.config_defaults import saved_config
-    from agra_jax.models import vae as vae_lib
+    """Everything the policy needs from a checkpoint, validated (:func:`agra_jax.policy.restore_policy_inputs`),
+    as numpy: params, configs, assets, VAE, text table."""
     from agra_jax.models.wam import abstract_params
-    from agra_jax.policy import resolve_checkpoint
-    from agra_jax.training.checkpoints import ASSETS_FORMAT, restore_params
-    from agra_jax.training.frozen import vae_params
-    from agra_jax.training.task import wam_config_from
-    from agra_jax.training.text import load_text_table
+    from agra_jax.policy import resolve_checkpoint, restore_policy_inputs
 
     if os.path.isdir(checkpoint) and not os.path.isdir(os.path.join(checkpoint, "params")):
         if any(os.path.isdir(os.path.join(checkpoint, i)) for i in ("config", "stats", "state")):
             _check_items(checkpoint)  # a step directory missing its params item
     step_dir = resolve_checkpoint(checkpoint)
     _check_items(step_dir)
-    params, config_json, assets = restore_params(step_dir)
-    if assets.get("format") != ASSETS_FORMAT:
-        raise ValueError(
-            f"{step_dir}/stats holds no policy assets (format {assets.get('format')!r}, want {ASSETS_FORMAT})"
-        )
-    config = saved_config(config_json)  # fields newer than the checkpoint take their defaults
-    cfg = wam_config_from(config)
-    params = jax.tree_util.tree_map(np.asarray, params)
-    check_params(params, abstract_params(cfg), f"{step_dir}/params (vs. the saved config's model)")
-    vae_cfg = vae_lib.vae_config(config.vae.preset, param_dtype=config.vae.dtype, dtype=config.vae.dtype)
-    return {
-        "step_dir": step_dir,
-        "params": params,
-        "config_json": config_json,
-        "config": config,
-        "cfg": cfg,
-        "assets": assets,
-        "vae_cfg": vae_cfg,
-        "vae_params": jax.tree_util.tree_map(np.asarray, vae_params(config, vae_cfg)),
-        "text_table": np.asarray(load_text_table(config.text, assets["instructions"]), np.float32),
-    }
+    ck = restore_policy_inputs(step_dir)
+    ck["params"] = jax.tree_util.tree_map(np.asarray, ck["params"])
+    check_params(ck["params"], abstract_params(ck["cfg"]), f"{step_dir}/params (vs. the saved config's model)")
+    ck["vae_params"] = jax.tree_util.tree_map(np.asarray, ck["vae_params"])
+    ck["text_table"] = np.asarray(ck["text_table"], np.float32)
+    return ck
 
 
 def _check_options(dtype: str, video_format: str) -> None:

@@ -3,8 +3,9 @@
     python -m agra_jax.train --config=configs/<name>.py[:variant=...] --workdir=DIR [--config.a.b=value ...]
 
 The resolved config is printed and saved to ``WORKDIR/config.json``. Rerunning the same command on
-a workdir resumes from its latest complete checkpoint. Multi-process: see ``agra_jax.training.multihost``
-and ``launch/``.
+a workdir resumes from its latest complete checkpoint; a rerun with another config (or other input files)
+stops before the first step with the list of changes (``agra_jax.training.resume``). Multi-process: see
+``agra_jax.training.multihost`` and ``launch/``.
 """
 
 from __future__ import annotations
@@ -15,13 +16,11 @@ import os
 import sys
 
 from absl import app, flags
-from ml_collections import config_flags
 
+from agra_jax.config.loader import define_config
 from agra_jax.demo.recipe import evaluate_demo, prepare_toyworld_data
 
-_CONFIG = config_flags.DEFINE_config_file(
-    "config", None, "Training config file (configs/*.py[:args]).", lock_config=True
-)
+_CONFIG = define_config(help_string="Training config file (configs/*.py[:args]); --config.a.b=value overrides.")
 _WORKDIR = flags.DEFINE_string("workdir", None, "Run directory (checkpoints, metrics, plots).")
 _COORDINATOR = flags.DEFINE_string("coordinator", None, "host:port of process 0 for multi-process runs.")
 _NUM_PROCESSES = flags.DEFINE_integer("num_processes", None, "Number of processes.")
@@ -45,6 +44,7 @@ def main(argv: list[str]) -> None:
     import jax
 
     from agra_jax.training.loop import train
+    from agra_jax.training.resume import check_resume
     from agra_jax.training.task import build_task
 
     config = _CONFIG.value
@@ -57,6 +57,7 @@ def main(argv: list[str]) -> None:
     if toyworld:  # the demo recipe: generate its dataset and stats into the workdir first
         prepare_toyworld_data(config, workdir)
     task = build_task(config, workdir)  # validates every field before anything compiles
+    check_resume(config, workdir, task.stats["fingerprints"])  # before config.json is rewritten
     if jax.process_index() == 0:
         resolved = config.to_json_best_effort(indent=2)
         print(resolved)

@@ -6,10 +6,10 @@ evaluates closed loop per split and writes rollout PNGs.
     python -m agra_jax.train --config=configs/demo.py:variant=wam --workdir=/tmp/agra_demo_wam
 Args after ``:``: ``variant`` (paper variant), ``target`` (segmentation | dinov2: random-init tiny DINOv2).
 The video DiT starts from the shipped toy-world pretraining (``init.video_dit``, the ``toy`` preset's widths);
-with another ``model.preset`` pass ``--config.init.video_dit=`` to start it random.
+with another ``model.preset`` pass ``--config.init.video_dit= --config.init.allow_random=True`` to start it random.
 """
 
-from agra_jax.config_defaults import base_config, parse_arg
+from agra_jax.config.base import base_config, parse_arg
 from agra_jax.demo.fit_vae import MICRO_VAE
 from agra_jax.demo.pretrain_video import MICRO_COSMOS
 
@@ -41,6 +41,7 @@ def get_config(arg: str | None = None):
     c.init.video_dit = MICRO_COSMOS
     c.vae.dtype = "float32"
     c.target.kind = args.get("target", "segmentation")
+    c.init.allow_random = c.target.kind == "dinov2"  # its tiny DINOv2 target is random by design (no weights)
     c.target.size = "tiny"
     c.target.image_size = 64
     c.target.dtype = "float32"

@@ -1,11 +1,11 @@
 """Helpers the tests share (importable as ``tests.helpers``); fixtures live in ``tests/conftest.py``."""
 
 import functools
-import importlib.util
 import pathlib
 
 import numpy as np
 
+from agra_jax.config.loader import load_config
 from agra_jax.policy import load_policy as _load_policy
 from agra_jax.policy import resolve_checkpoint
 
@@ -20,13 +20,10 @@ def rel_err(ours, ref) -> float:
     return float(np.linalg.norm(ours - ref) / max(np.linalg.norm(ref), 1e-30))
 
 
-def config_file(name: str, arg: str = ""):
-    """``configs/<name>.py``'s ``get_config(arg)`` (the file the CLI's ``--config`` loads)."""
+def config_file(name: str, arg: str = "", *overrides: str):
+    """``configs/<name>.py[:arg]`` with ``--config.a.b=value`` ``overrides``, loaded as the CLI's ``--config`` does."""
     path = REPO / "configs" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(f"cfg_{name}", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.get_config(arg)
+    return load_config(f"{path}:{arg}" if arg else str(path), overrides)
 
 
 def demo_token_grid() -> tuple[int, int]:

@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     from agra_jax.compile_cache import enable_compilation_cache
 
     enable_compilation_cache()
-    from agra_jax.bench.common import load_config
+    from agra_jax.config.loader import load_config
 
     spec = args.config or DEFAULT_CONFIG.get(args.what)
     config = load_config(spec, overrides) if spec else None

@@ -1,10 +1,8 @@
-"""Shared benchmark helpers: wall-clock timing of device-synchronised calls, config loading with
-``--config.a.b=value`` overrides, and a stand-in dataset for configs whose data is not on this machine."""
+"""Shared benchmark helpers: wall-clock timing of device-synchronised calls and a stand-in dataset for configs
+whose data is not on this machine (configs load through :mod:`agra_jax.config.loader`, as on every command line)."""
 
 from __future__ import annotations
 
-import ast
-import importlib.util
 import logging
 import os
 import statistics
@@ -48,57 +46,6 @@ def summarize(times: Sequence[float], first: float | None = None) -> dict[str, A
     }
 
 
-def _parse_value(text: str) -> Any:
-    try:
-        return ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-        return text
-
-
-def apply_overrides(config, overrides: Sequence[str]):
-    """Apply ``--config.a.b=value`` (or ``a.b=value``) strings to a (locked) ml_collections config."""
-    for item in overrides:
-        key, sep, value = item.removeprefix("--").removeprefix("config.").partition("=")
-        if not sep:
-            raise ValueError(f"override {item!r}: expected --config.a.b=value")
-        *path, leaf = key.split(".")
-        node = config
-        for part in path:
-            if part not in node:
-                raise ValueError(f"override {item!r}: config has no field {part!r}")
-            node = node[part]
-        if leaf not in node:
-            raise ValueError(f"override {item!r}: config has no field {key!r}")
-        old = node[leaf]
-        new = _parse_value(value)
-        if isinstance(old, str) and not isinstance(new, str):
-            new = value
-        if isinstance(old, float) and isinstance(new, int):
-            new = float(new)
-        with config.unlocked() if hasattr(config, "unlocked") else _null():
-            node[leaf] = new
-    return config
-
-
-class _null:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
-
-
-def load_config(spec: str, overrides: Sequence[str] = ()):
-    """``configs/demo.py[:arg]`` -> the config from its ``get_config(arg)``, with ``overrides`` applied."""
-    path, _, arg = spec.partition(":")
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"config file {path} not found")
-    module_spec = importlib.util.spec_from_file_location(f"bench_config_{abs(hash(path))}", path)
-    module = importlib.util.module_from_spec(module_spec)
-    module_spec.loader.exec_module(module)
-    return apply_overrides(module.get_config(arg or None), overrides)
-
-
 def ensure_bench_data(config, workdir: str):
     """Make ``config`` buildable here: a config without datasets gets a small synthetic LeRobot dataset
     at its window and image size (identity normalisation); a ``text.kind=cache`` without a cache path
@@ -118,9 +65,10 @@ def ensure_bench_data(config, workdir: str):
             if not os.path.exists(os.path.join(root, "meta", "info.json")):
                 write_lerobot(root, [need + 8, need + 16], size=(h, w))
             config.data.sources = [{"name": "bench", "format": "lerobot", "path": root}]
-            config.data.norm = {"state": "identity", "action": "identity"}
+            config.data.norm = (("state", "identity"), ("action", "identity"))
             config.data.stats_path = ""
             log.warning("config has no data.sources: benchmarking on a synthetic LeRobot dataset in %s", root)
+        config.init.allow_random = True  # step time does not depend on the weights: start what is absent random
         if config.text.kind == "cache" and not config.text.path:
             config.text.kind = "hashed"
             log.warning("text.kind=cache without text.path: hashed text embeddings of the same shape")

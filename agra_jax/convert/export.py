@@ -20,13 +20,14 @@ from typing import Any
 
 import numpy as np
 
+from agra_jax.config.errors import ConfigError
 from agra_jax.convert import cosmos, target_encoders, wan_vae
 from agra_jax.convert.keymaps import KeyMapError, _flatten, flax_to_torch
 from agra_jax.models.target_encoder_config import TargetEncoderConfig, swiglu_hidden
 from agra_jax.models.target_encoders import abstract_params as encoder_abstract_params
 from agra_jax.models.vae import VAEConfig
 from agra_jax.models.vae import abstract_params as vae_abstract_params
-from agra_jax.models.video_dit_config import ConfigError, VideoDiTConfig
+from agra_jax.models.video_dit_config import VideoDiTConfig
 
 DTYPES = ("float32", "bfloat16")
 

@@ -14,10 +14,10 @@ import re
 import jax
 import jax.numpy as jnp
 
+from agra_jax.config.errors import ConfigError
 from agra_jax.convert.io import StateDict, read_config, read_state_dict
 from agra_jax.convert.keymaps import CONV2D, CONV3D, IDENTITY, Rule, Transform, squeeze_trailing, torch_to_flax
 from agra_jax.models.vae import VAEConfig, WanVAE, abstract_params
-from agra_jax.models.video_dit_config import ConfigError
 
 Row = tuple[str, str, str, Transform]
 FORMATS = ("diffusers", "original")

@@ -2,7 +2,7 @@
 
 ``DataConfig.from_any`` accepts a ``DataConfig``, a plain dict or an ``ml_collections.ConfigDict`` (the
 ``config.data`` block of a training config), so the training configs stay ml_collections files.
-Unknown keys fail with a ``DataConfigError`` naming the field.
+Unknown keys fail with a ``ConfigError`` naming the field.
 """
 
 from __future__ import annotations
@@ -11,13 +11,11 @@ import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
+from agra_jax.config.errors import ConfigError
+
 FORMATS = ("lerobot", "rlds", "egodex")
 NORM_MODES = ("minmax", "q99", "mean_std", "identity")
 RESIZE_MODES = ("stretch", "crop", "pad")
-
-
-class DataConfigError(ValueError):
-    """A data configuration field holds an impossible value; the message names the field."""
 
 
 class DataError(RuntimeError):
@@ -85,7 +83,7 @@ class DataConfig:
 
     def validate(self) -> DataConfig:
         def fail(field: str, why: str):
-            raise DataConfigError(f"DataConfig.{field}: {why}")
+            raise ConfigError(f"DataConfig.{field}: {why}")
 
         if not self.sources:
             fail("sources", "at least one source is required")
@@ -158,7 +156,7 @@ def _fields(cls: type, d: Mapping[str, Any], where: str) -> dict[str, Any]:
     known = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(d) - known)
     if unknown:
-        raise DataConfigError(f"{where}: unknown field(s) {unknown}; known: {sorted(known)}")
+        raise ConfigError(f"{where}: unknown field(s) {unknown}; known: {sorted(known)}")
     out = dict(d)
     for key in ("norm",):
         if key in out:

@@ -8,7 +8,7 @@ Batch contract (numpy, per process; the training step and the model rely on it):
     actions        float32 [B, K, Da]       normalised, padded to the max action dim
     action_mask    float32 [B, K, Da]       0 on padded dims and on steps past the episode end
     embodiment_id  int32   [B]
-    instruction_id int32   [B]              row of the text table (``text.load_text_table``)
+    instruction_id int32   [B]              row of the text table (``data.text.load_text_table``)
     episode_index  int32   [B]              the dataset's episode index
     frame_index    int32   [B]              window start frame t
 
@@ -37,7 +37,8 @@ import logging
 import grain
 import numpy as np
 
-from agra_jax.data.config import DataConfig, DataConfigError, DataError, SourceConfig
+from agra_jax.config.errors import ConfigError
+from agra_jax.data.config import DataConfig, DataError, SourceConfig
 from agra_jax.data.normalize import Normalizer, load_stats
 from agra_jax.data.sources.base import Source
 from agra_jax.data.windows import WindowSpec, augment, make_window, window_index
@@ -59,7 +60,7 @@ def open_source(cfg: SourceConfig) -> Source:
         from agra_jax.data.sources.rlds import RLDSSource
 
         return RLDSSource(cfg)
-    raise DataConfigError(f"SourceConfig.format: unknown {cfg.format!r}")
+    raise ConfigError(f"SourceConfig.format: unknown {cfg.format!r}")
 
 
 def good_episodes(source: Source, cfg: DataConfig) -> list[int]:
@@ -106,7 +107,7 @@ def open_mixture(data_config, *, require_stats: bool = True) -> Mixture:
     da = max(src.action_dim for src in sources) if cfg.max_action_dim == 0 else cfg.max_action_dim
     for src in sources:
         if src.state_dim > ds or src.action_dim > da:
-            raise DataConfigError(
+            raise ConfigError(
                 f"DataConfig.max_state_dim/max_action_dim ({ds}/{da}) smaller than source {src.name}'s "
                 f"{src.state_dim}/{src.action_dim}"
             )
@@ -127,13 +128,6 @@ def open_mixture(data_config, *, require_stats: bool = True) -> Mixture:
 def instruction_vocab(data_config) -> list[str]:
     """Sorted unique instructions of the mixture: ``instruction_id`` indexes this list."""
     return open_mixture(data_config, require_stats=False).vocab
-
-
-def instruction_table(data_config, cache_dir: str) -> np.ndarray:
-    """``instruction_embeddings [num_instructions, L, D]`` whose row ``i`` is ``instruction_id == i``."""
-    from agra_jax.data.text import load_text_table
-
-    return load_text_table(cache_dir, instruction_vocab(data_config))
 
 
 class _MakeWindow(grain.transforms.RandomMap):
@@ -178,7 +172,7 @@ class BlockShard(grain.MapDataset):
     def __init__(self, parent: grain.MapDataset, local_batch: int, process_index: int, process_count: int):
         super().__init__(parent)
         if not 0 <= process_index < process_count:
-            raise DataConfigError(f"process_index {process_index} not in [0, {process_count})")
+            raise ConfigError(f"process_index {process_index} not in [0, {process_count})")
         self._local, self._index, self._count = local_batch, process_index, process_count
 
     def __len__(self) -> int:

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from agra_jax.models.video_dit_config import ConfigError
+from agra_jax.config.errors import ConfigError
 from agra_jax.toyworld.lerobot_writer import read_scenes
 from agra_jax.toyworld.world import CLASSES, INSTANCE_CONTAINER0, INSTANCE_OBJECT0
 

@@ -14,7 +14,8 @@ import logging
 
 import numpy as np
 
-from agra_jax.data.config import DataConfigError
+from agra_jax.config.errors import ConfigError
+from agra_jax.config.loader import define_config
 from agra_jax.data.normalize import compute_stats, save_stats
 from agra_jax.data.pipeline import open_mixture
 
@@ -44,7 +45,7 @@ def main(argv) -> None:
         out = f.out or data.get("stats_path", "")
     else:
         if not f.path:
-            raise DataConfigError("give --config=... or --format/--path")
+            raise ConfigError("give --config=... or --format/--path")
         source = {"name": f.name or "source", "format": f.format, "path": f.path}
         for key in ("state_keys", "action_keys"):
             if getattr(f, key):
@@ -53,16 +54,15 @@ def main(argv) -> None:
             source["video_key"] = f.video_key
         data, out = {"sources": [source]}, f.out
     if not out:
-        raise DataConfigError("--out (or data.stats_path in the config) is required")
+        raise ConfigError("--out (or data.stats_path in the config) is required")
     save_stats(out, mixture_stats(data))
     print(f"wrote {out}")
 
 
 def _define_flags() -> None:
     from absl import flags
-    from ml_collections import config_flags
 
-    config_flags.DEFINE_config_file("config", None, "training config file (uses its data block)", lock_config=False)
+    define_config(help_string="training config file (uses its data block)")
     flags.DEFINE_string("out", "", "output JSON (default: data.stats_path)")
     flags.DEFINE_string("format", "lerobot", "source format without --config: lerobot | rlds | egodex")
     flags.DEFINE_string("path", "", "dataset path without --config")

@@ -69,6 +69,7 @@ def train_command(
         f"--workdir={workdir}",
         "--config.train.stage=video_only",
         "--config.init.video_dit=",  # from scratch, not from the shipped asset
+        "--config.init.allow_random=True",
         f"--config.train.num_steps={steps}",
         f"--config.train.checkpoint_every={steps}",
         f"--config.train.seed={seed}",

@@ -136,7 +136,7 @@ def load_samples(
         low = source.low_dim(pos)
         clip_idx = np.minimum(t + offsets, n - 1)
         uniq, inverse = np.unique(clip_idx, return_inverse=True)
-        clip = resize(source.frames(pos, uniq), size, d.get("resize_mode", "stretch"))[inverse]
+        clip = resize(source.frames(pos, uniq), size, policy.resize_mode)[inverse]
         ep = source.episode_index(pos)
         lat_idx = np.minimum(t + latent_offsets, n - 1)
         mask = classes = None

@@ -12,7 +12,7 @@ from typing import Any
 
 import jax.numpy as jnp
 
-from agra_jax.models.video_dit_config import ConfigError
+from agra_jax.config.errors import ConfigError
 from agra_jax.models.vit_resize import POS_RESIZE_RULES
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)

@@ -28,8 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from agra_jax.compile_cache import FAST_COMPILE
+from agra_jax.config.errors import ConfigError
 from agra_jax.models.vae_blocks import Decoder, Encoder, causal_conv3d
-from agra_jax.models.video_dit_config import ConfigError
 
 F32 = jnp.float32
 

@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from agra_jax.config.errors import ConfigError
 from agra_jax.models.layers import (
     RMSNorm,
     apply_rope,
@@ -40,7 +41,7 @@ from agra_jax.models.layers import (
     rope_3d_angles,
     timestep_sinusoid,
 )
-from agra_jax.models.video_dit_config import ConfigError, VideoDiTConfig
+from agra_jax.models.video_dit_config import VideoDiTConfig
 
 F32 = jnp.float32
 

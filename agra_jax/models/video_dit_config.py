@@ -5,11 +5,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from agra_jax.config.errors import ConfigError
 from agra_jax.models.layers import REMAT_POLICIES
-
-
-class ConfigError(ValueError):
-    """A configuration field holds an impossible value; the message names the field."""
 
 
 @dataclasses.dataclass(frozen=True)

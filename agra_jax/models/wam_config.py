@@ -12,8 +12,9 @@ import dataclasses
 import math
 from typing import Any
 
+from agra_jax.config.errors import ConfigError
 from agra_jax.models.layers import REMAT_POLICIES
-from agra_jax.models.video_dit_config import ConfigError, VideoDiTConfig, video_dit_config
+from agra_jax.models.video_dit_config import VideoDiTConfig, video_dit_config
 
 PASSES = ("action_cond", "video")
 BRIDGE_MODES = ("multi", "single")

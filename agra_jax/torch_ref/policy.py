@@ -24,10 +24,10 @@ import numpy as np
 import torch
 
 from agra_jax.convert.io import read_state_dict
+from agra_jax.data.hashed_text import hashed_text_table
 from agra_jax.models.wam_config import WAMConfig
 from agra_jax.policy import EmbodimentAssets, Policy
 from agra_jax.torch_ref.wam import WorldActionModel
-from agra_jax.training.text import hashed_text_table
 
 POLICY_FORMAT = "agra_jax.torch_policy/1"
 
@@ -104,6 +104,7 @@ class TorchPolicy:
         assets = meta["assets"]
         self.instructions = list(assets["instructions"])
         self.image_size = tuple(assets["image_size"])
+        self.resize_mode = assets.get("resize_mode", "stretch")  # the run's data.resize_mode (older assets: stretch)
         self.latent_grid = tuple(assets["latent_grid"])
         self.embodiments = {e.embodiment_id: e for e in map(EmbodimentAssets.from_json, assets["embodiments"])}
         self.state_dim = max(e.state_dim for e in self.embodiments.values())

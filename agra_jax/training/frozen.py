@@ -17,11 +17,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from agra_jax.config.errors import ConfigError
+from agra_jax.data.text import load_text_table
 from agra_jax.models import vae as vae_lib
 from agra_jax.models.target_encoders import init_target_encoder
-from agra_jax.models.video_dit_config import ConfigError
 from agra_jax.training.mesh import unbox
-from agra_jax.training.text import load_text_table
 
 log = logging.getLogger("agra_jax.train")
 
@@ -86,7 +86,7 @@ def target_params(config, spec) -> Any:
 
 def text_table(config, instructions) -> nn.Partitioned:
     """The instruction table, bf16, feature axis sharded like the first Cosmos projection."""
-    table = load_text_table(config.text, instructions)
+    table = load_text_table(config.text, instructions, allow_random=config.init.allow_random)
     return nn.Partitioned(jnp.asarray(table, jnp.bfloat16), names=(None, None, "text_in"))
 
 

@@ -2,7 +2,7 @@
 
 Mesh axes are ``("data", "fsdp", "tensor", "context")``. Modules name their parameter and
 activation axes logically (``embed``, ``heads``, ``activation_batch``...); the rules below map
-them to mesh axes. ``None`` means replicated.
+them to mesh axes (``DEFAULT_RULES``, the base config's ``mesh.rules``). ``None`` means replicated.
 """
 
 from __future__ import annotations
@@ -14,29 +14,9 @@ import jax
 import numpy as np
 from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
 
-MESH_AXES = ("data", "fsdp", "tensor", "context")
+from agra_jax.config.base import DEFAULT_RULES
 
-# Logical axis -> mesh axis (or tuple of mesh axes). FSDP shards the model dimension of every
-# matrix; tensor parallelism shards heads / MLP / modulation outputs; batch spans data x fsdp.
-DEFAULT_RULES: tuple[tuple[str, str | tuple[str, ...] | None], ...] = (
-    ("activation_batch", ("data", "fsdp")),
-    ("activation_length", "context"),
-    ("activation_embed", None),
-    ("activation_heads", "tensor"),
-    ("layers", None),
-    ("embed", "fsdp"),
-    ("embed_out", "tensor"),
-    ("heads", "tensor"),
-    ("head_dim", None),
-    ("mlp", "tensor"),
-    ("modulation", "tensor"),
-    ("adaln", None),
-    ("text_in", "fsdp"),
-    ("text_embed", None),
-    ("patch_in", None),
-    ("patch_out", None),
-    ("norm", None),
-)
+MESH_AXES = ("data", "fsdp", "tensor", "context")
 
 
 def mesh_shape(sizes: Sequence[int], n_devices: int) -> tuple[int, ...]:

@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import dataclasses
 
+from agra_jax.config.errors import ConfigError
 from agra_jax.data.segmentation import INSTRUCTED_BOX, NUM_CLASSES
 from agra_jax.models.target_encoder_config import TargetEncoderConfig, dinov2_config, siglip_config
 from agra_jax.models.target_encoders import VisionTransformer
-from agra_jax.models.video_dit_config import ConfigError
 from agra_jax.training import flops as flops_lib
 
 KINDS = ("dinov2", "siglip", "segmentation")

@@ -12,79 +12,31 @@ anything compiles, and provides what the loop needs (see :func:`agra_jax.trainin
 from __future__ import annotations
 
 import logging
-from typing import Any
 
 import jax
 import jax.numpy as jnp
 
+from agra_jax.config.errors import ConfigError
+from agra_jax.config.typed import data_config_from, wam_config_from
 from agra_jax.data.segmentation import SegmentationIterator, segmentation_targets
 from agra_jax.models import vae as vae_lib
 from agra_jax.models.agra_targets import build_agra_targets, latent_frame_indices
-from agra_jax.models.video_dit_config import ConfigError
 from agra_jax.models.wam import WorldActionModel, _dummy_inputs, compute_loss
-from agra_jax.models.wam_config import WAMConfig, variant
 from agra_jax.training import flops as flops_lib
+from agra_jax.training.fingerprints import run_fingerprints
+from agra_jax.training.inputs import check_inputs
 from agra_jax.training.optim import trainable_groups
 from agra_jax.training.targets import TargetSpec
 
 log = logging.getLogger("agra_jax.train")
 
 
-def _sub(value: str, workdir: str) -> str:
-    return value.replace("{workdir}", workdir) if isinstance(value, str) else value
-
-
-def wam_config_from(config) -> WAMConfig:
-    """The WAMConfig of ``config.model`` (variant + the exposed overrides)."""
-    m = config.model
-    base = variant(m.variant, m.preset)
-    video = base.video.replace(
-        dtype=m.video_dtype,
-        remat=m.video_remat,
-        attention_impl=m.attention_impl,
-        qk_norm_eps=m.qk_norm_eps,
-        scan_unroll=m.video_scan_unroll,
-    )
-    action = base.action.replace(
-        dtype=m.head_dtype,
-        remat=m.head_remat,
-        attention_impl=m.attention_impl,
-        action_horizon=m.action_horizon,
-        max_state_dim=m.max_state_dim,
-        max_action_dim=m.max_action_dim,
-        num_embodiments=m.num_embodiments,
-    )
-    bridge = base.bridge.replace(dtype=m.head_dtype, remat=m.head_remat, attention_impl=m.attention_impl)
-    overrides: dict[str, Any] = dict(
-        video=video,
-        action=action,
-        bridge=bridge,
-        lambda_video=m.lambda_video,
-        lambda_action=m.lambda_action,
-        lambda_agra=m.lambda_agra,
-        text_dropout=m.text_dropout,
-        action_noise_repeats=m.action_noise_repeats,
-    )
-    if base.agra and config.target.kind in ("dinov2", "siglip") and base.target_encoder != config.target.kind:
-        raise ConfigError(
-            f"model.variant={m.variant!r} aligns to {base.target_encoder!r} but target.kind={config.target.kind!r}"
-        )
-    return base.replace(**overrides)
-
-
 class WAMTask:
     """Everything the training loop needs for the world action model (see the module docstring)."""
 
     def __init__(self, config, workdir: str):
-        from agra_jax.data.config import DataConfig
-
         self.config, self.workdir = config, workdir
-        data = config.data.to_dict()
-        data["stats_path"] = _sub(data["stats_path"], workdir)
-        data["sources"] = [dict(s, path=_sub(s["path"], workdir)) for s in data["sources"]]
-        if not data["sources"]:
-            raise ConfigError("data.sources is empty: give at least one dataset (see configs/real.py)")
-        self.data_config = DataConfig.from_any(data)
+        self.data_config = data_config_from(config, workdir)
         self.cfg = wam_config_from(config)
         self.stage = config.train.stage
         self.groups = trainable_groups(self.stage, self.cfg.freeze_backbone)
@@ -104,6 +56,7 @@ class WAMTask:
         self.vae_cfg = vae_lib.vae_config(config.vae.preset, param_dtype=config.vae.dtype, dtype=config.vae.dtype)
         self.target = TargetSpec.from_config(config.target, self.cfg) if self.loss_cfg.agra else None
         self._check_shapes()
+        check_inputs(config, target_encoder=self.uses_target_encoder)
         self.stats = self._policy_assets()
         self.instructions = self.stats["instructions"]
         self.model = WorldActionModel(self.cfg)
@@ -139,11 +92,19 @@ class WAMTask:
             "format": ASSETS_FORMAT,
             "instructions": list(mix.vocab),
             "image_size": list(self.data_config.image_size),
+            "resize_mode": self.data_config.resize_mode,
             "num_frames": self.data_config.num_frames,
             "latent_grid": list(self.latent_grid),
             "embodiments": embodiments,
             "stats": load_stats(self.data_config.stats_path) if self.data_config.stats_path else {},
+            # the VAE / target / text cache / stats files as found now (agra_jax.training.fingerprints)
+            "fingerprints": run_fingerprints(self.config, self.workdir, target=self.uses_target_encoder),
         }
+
+    @property
+    def uses_target_encoder(self) -> bool:
+        """Whether the loss runs a frozen AGRA target encoder (read from ``init.target``)."""
+        return self.target is not None and self.target.encoder is not None
 
     # ---------------------------------------------------------------- validation
     def _check_shapes(self) -> None:

@@ -123,7 +123,7 @@ def test_bf16_export_loads(tmp_path):
 
 def test_to_jax_output_is_accepted_by_init_fields(tmp_path):
     """The training config's ``init.*`` reader takes the directory and checks the architecture."""
-    from agra_jax.models.video_dit_config import ConfigError
+    from agra_jax.config.errors import ConfigError
     from agra_jax.training.frozen import _check_same_architecture, _load_weights
 
     model, _ = _wan_vae()

@@ -5,7 +5,8 @@ import collections
 import numpy as np
 import pytest
 
-from agra_jax.data.config import DataConfig, DataConfigError
+from agra_jax.config.errors import ConfigError
+from agra_jax.data.config import DataConfig
 from agra_jax.data.normalize import compute_stats, save_stats
 from agra_jax.data.pipeline import (
     iterator_state_json,
@@ -129,11 +130,11 @@ def test_augmentation_off_by_default_and_deterministic(data):
 
 
 def test_config_errors_name_the_field(data):
-    with pytest.raises(DataConfigError, match="unknown field"):
+    with pytest.raises(ConfigError, match="unknown field"):
         DataConfig.from_any(dict(data, frames=3))
-    with pytest.raises(DataConfigError, match=r"sources\[0\].format"):
+    with pytest.raises(ConfigError, match=r"sources\[0\].format"):
         DataConfig.from_any(dict(data, sources=[dict(data["sources"][0], format="hdf5")]))
-    with pytest.raises(DataConfigError, match="max_state_dim"):
+    with pytest.raises(ConfigError, match="max_state_dim"):
         make_train_iterator(
             dict(data, max_state_dim=2), batch_size_per_process=1, process_index=0, process_count=1, seed=0
         )

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from agra_jax.config.errors import ConfigError
 from agra_jax.data.config import DataConfig
 from agra_jax.data.segmentation import INSTRUCTED_BOX, INSTRUCTED_OBJECT, SegmentationIterator, segmentation_targets
-from agra_jax.models.video_dit_config import ConfigError
 from agra_jax.models.wam_config import wam_config
 from agra_jax.toyworld import read_ground_truth, read_scene, write_dataset
 from agra_jax.toyworld.world import INSTANCE_CONTAINER0, INSTANCE_OBJECT0

@@ -24,7 +24,7 @@ from agra_jax.models.wam_config import wam_config
 from agra_jax.toyworld.env import ToyWorldEnv
 from agra_jax.toyworld.expert import expert_episode
 from agra_jax.training.frozen import _check_same_architecture, _load_weights, vae_params
-from agra_jax.training.text import hashed_text_table
+from agra_jax.data.hashed_text import hashed_text_table
 from tests.helpers import config_file, vae_init_config
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))

@@ -13,9 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from agra_jax.config.errors import ConfigError
 from agra_jax.convert import load_torch
 from agra_jax.convert.keymaps import KeyMapError
-from agra_jax.models.target_encoder_config import ConfigError, dinov2_config, siglip_config
+from agra_jax.models.target_encoder_config import dinov2_config, siglip_config
 from agra_jax.models.target_encoders import param_count, preprocess
 from agra_jax.models.vit_resize import resize_2d, resize_matrix, resize_pos_grid
 from tests.helpers import rel_err

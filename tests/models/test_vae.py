@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from agra_jax.config.errors import ConfigError
 from agra_jax.convert import load_torch
 from agra_jax.convert.keymaps import KeyMapError
 from agra_jax.convert.wan_vae import table
@@ -23,7 +24,6 @@ from agra_jax.models.vae import (
     normalize,
     vae_config,
 )
-from agra_jax.models.video_dit_config import ConfigError
 from tests.helpers import rel_err
 from tests.torch_helpers import randomize_, to_numpy
 

@@ -8,11 +8,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from agra_jax.config.errors import ConfigError
 from agra_jax.convert import load_torch
 from agra_jax.convert.cosmos import _TABLE, abstract_params
 from agra_jax.convert.keymaps import KeyMapError
 from agra_jax.models.video_dit import VideoDiT, init_video_dit
-from agra_jax.models.video_dit_config import ConfigError, VideoDiTConfig, video_dit_config
+from agra_jax.models.video_dit_config import VideoDiTConfig, video_dit_config
 from tests.helpers import rel_err
 from tests.torch_helpers import randomize_, to_numpy, torchvision_resize_shim
 

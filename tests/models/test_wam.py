@@ -10,8 +10,8 @@ import numpy as np
 import optax
 import pytest
 
+from agra_jax.config.errors import ConfigError
 from agra_jax.models.bridge import Bridge
-from agra_jax.models.video_dit_config import ConfigError
 from agra_jax.models.wam import abstract_params, compute_loss, draw_noise
 from agra_jax.models.wam_config import VARIANTS, variant, wam_config
 

@@ -30,6 +30,7 @@ def test_real_config_lowers_on_8_devices(toy_source):
     cfg.data.sources = [source]
     cfg.data.stats_path = stats
     cfg.text.kind = "hashed"
+    cfg.init.allow_random = True  # no public weights here: lowering needs only the shapes
     task = build_demo_task(cfg, workdir)
     lowered, info = lower_train_step(task, cfg, make_mesh((1, 8, 1, 1)))
     groups = info["params_by_group"]
@@ -45,7 +46,7 @@ def test_real_config_lowers_on_8_devices(toy_source):
 
 
 def test_impossible_combinations_fail_before_compile(toy_source):
-    from agra_jax.models.video_dit_config import ConfigError
+    from agra_jax.config.errors import ConfigError
     from tests.helpers import build_demo_task
 
     source, stats, workdir = toy_source
@@ -53,6 +54,7 @@ def test_impossible_combinations_fail_before_compile(toy_source):
     cfg.data.sources = [source]
     cfg.data.stats_path = stats
     cfg.text.kind = "hashed"
+    cfg.init.allow_random = True  # no public weights here: lowering needs only the shapes
     cfg.data.action_horizon = 16  # the model's K is 48
     with pytest.raises(ConfigError, match="action_horizon"):
         build_demo_task(cfg, workdir)

@@ -215,7 +215,7 @@ def test_two_processes_equal_one_process(tmp_path):
     # The parity-test widths: with the toy preset's width-64 params sharded fsdp=4, XLA:CPU (jax 0.10.2)
     # deadlocked in-process on 8 fake devices (ranks of one fsdp group entered two different collectives).
     # (the shipped pretrained video DiT has the toy preset's widths, so the tiny model starts random)
-    tiny = ("--config.model.preset=tiny", "--config.init.video_dit=")
+    tiny = ("--config.model.preset=tiny", "--config.init.video_dit=", "--config.init.allow_random=True")
     steps = ("--config.train.num_steps=2", "--config.mesh.fsdp=4", *tiny)
     _run_restarting_a_stall(one, *steps, devices=8)
     _run_restarting_a_stall(two, *steps, nproc=2)

@@ -181,7 +181,7 @@ class _NaNAfterTask:
 
 
 def test_loop_aborts_on_consecutive_nonfinite_steps_between_log_steps(tmp_path):
-    from agra_jax.config_defaults import base_config
+    from agra_jax.config.base import base_config
     from agra_jax.training.loop import NonFiniteAbort, train
 
     config = base_config()
@@ -297,8 +297,8 @@ def test_first_save_of_replicated_small_arrays_compiles_nothing(tmp_path):
 def test_checkpoint_config_from_before_a_field_existed_still_loads():
     """A checkpoint's config saved before ``model.video_scan_unroll`` / ``model.action_noise_repeats`` existed
     (the policy and the exporter failed with AttributeError) loads with those fields at their defaults."""
-    from agra_jax.config_defaults import saved_config
-    from agra_jax.training.task import wam_config_from
+    from agra_jax.config.saved import saved_config
+    from agra_jax.config.typed import wam_config_from
     from tests.helpers import demo_config
 
     old = json.loads(demo_config().to_json_best_effort())

@@ -1,15 +1,45 @@
-"""Defaults shared by the training configs in ``configs/`` (ml_collections).
+"""The base config every ``configs/*.py`` starts from (ml_collections).
 
 A config file defines ``get_config(arg: str)``; ``arg`` is what follows ``:`` on the command line,
 a comma-separated list of ``key=value`` (``variant=agra_l15,stage=head_finetune``). Every field is
-locked: a typo in ``--config.a.b=value`` fails before anything compiles.
+locked: a typo in ``--config.a.b=value`` fails before anything compiles. ``config.data`` holds every
+field of :class:`agra_jax.data.config.DataConfig` (its defaults, with the paper's window), so each one can
+be set from the command line; ``data.sources`` takes a JSON list there (:mod:`agra_jax.config.loader`).
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import ml_collections
 
-from agra_jax.training.mesh import DEFAULT_RULES
+from agra_jax.data.config import DataConfig
+
+# Logical axis -> mesh axis (or tuple of mesh axes), the default of ``mesh.rules`` (agra_jax.training.mesh).
+# FSDP shards the model dimension of every matrix; tensor parallelism shards heads / MLP / modulation outputs;
+# batch spans data x fsdp.
+DEFAULT_RULES: tuple[tuple[str, str | tuple[str, ...] | None], ...] = (
+    ("activation_batch", ("data", "fsdp")),
+    ("activation_length", "context"),
+    ("activation_embed", None),
+    ("activation_heads", "tensor"),
+    ("layers", None),
+    ("embed", "fsdp"),
+    ("embed_out", "tensor"),
+    ("heads", "tensor"),
+    ("head_dim", None),
+    ("mlp", "tensor"),
+    ("modulation", "tensor"),
+    ("adaln", None),
+    ("text_in", "fsdp"),
+    ("text_embed", None),
+    ("patch_in", None),
+    ("patch_out", None),
+    ("norm", None),
+)
+
+# The paper's real-robot window (DataConfig's own defaults are the simulation's).
+_DATA_DEFAULTS = dict(num_frames=17, frame_stride=3, action_horizon=48, image_size=(192, 336), num_workers=8)
 
 
 def parse_arg(arg: str | None, allowed: dict[str, str]) -> dict[str, str]:
@@ -23,6 +53,15 @@ def parse_arg(arg: str | None, allowed: dict[str, str]) -> dict[str, str]:
             raise ValueError(f"config argument {key!r} unknown; choose from {sorted(allowed)}")
         out[key] = value
     return out
+
+
+def data_block() -> ml_collections.ConfigDict:
+    """Every :class:`DataConfig` field with its default (``_DATA_DEFAULTS`` for the window); ``sources`` a list."""
+    block = {}
+    for field in dataclasses.fields(DataConfig):
+        value = field.default if field.default is not dataclasses.MISSING else []
+        block[field.name] = _DATA_DEFAULTS.get(field.name, value)
+    return ml_collections.ConfigDict(block)
 
 
 def base_config() -> ml_collections.ConfigDict:
@@ -70,21 +109,16 @@ def base_config() -> ml_collections.ConfigDict:
     c.text.max_tokens = 512
     c.text.dim = 100352
 
-    c.data = ml_collections.ConfigDict()
-    c.data.sources = []
-    c.data.num_frames = 17
-    c.data.frame_stride = 3
-    c.data.action_horizon = 48
-    c.data.image_size = (192, 336)
-    c.data.stats_path = ""
-    c.data.num_workers = 8
-    c.data.skip_bad_episodes = False
+    c.data = data_block()
 
     c.init = ml_collections.ConfigDict()
     c.init.video_dit = ""  # converted public weights (diffusers dir / .pt / to-jax output)
     c.init.vae = ""
     c.init.target = ""
     c.init.checkpoint = ""  # an earlier stage's checkpoint step dir (params only)
+    # An empty init.video_dit / init.vae / init.target (where the run uses one) or text.path (text.kind=cache)
+    # stops the run before any model is built; True starts those parts random instead (logged), text hashed.
+    c.init.allow_random = False
 
     c.train = ml_collections.ConfigDict()
     c.train.stage = "joint"  # video_only | joint | head_finetune
@@ -105,6 +139,9 @@ def base_config() -> ml_collections.ConfigDict:
     c.train.compilation_cache = "~/.cache/agra_jax/xla"  # persistent XLA cache ("" disables)
     c.train.profile_start = -1
     c.train.profile_steps = 5
+    # A rerun on a workdir whose latest checkpoint has another config (or other input files) stops with the diff;
+    # True resumes anyway and logs it (agra_jax.training.resume).
+    c.train.allow_config_change = False
 
     c.optim = ml_collections.ConfigDict()
     c.optim.video_lr = 1e-5
@@ -125,19 +162,3 @@ def base_config() -> ml_collections.ConfigDict:
     c.mesh.context = 1
     c.mesh.rules = [list(rule) for rule in DEFAULT_RULES]
     return c
-
-
-def saved_config(saved: dict) -> ml_collections.ConfigDict:
-    """A checkpoint's saved config laid over today's :func:`base_config`: fields added since the
-    checkpoint was written (e.g. ``model.video_scan_unroll``) take their defaults instead of failing."""
-    merged = base_config().to_dict()
-
-    def merge(into: dict, values: dict) -> None:
-        for key, value in values.items():
-            if isinstance(value, dict) and isinstance(into.get(key), dict):
-                merge(into[key], value)
-            else:
-                into[key] = value
-
-    merge(merged, saved)
-    return ml_collections.ConfigDict(merged)

@@ -1,0 +1,21 @@
+"""The configuration errors of agra_jax: one :class:`ConfigError` (a ``ValueError``) and its kinds.
+
+Every message names the field (``data.sources[0].format``, ``init.vae``) or the file it is about. This
+module imports nothing, so every layer (models, data, convert, training, ...) can raise them.
+"""
+
+
+class ConfigError(ValueError):
+    """A configuration field holds an impossible value; the message names the field."""
+
+
+class MissingInputError(ConfigError):
+    """A run would start a model part from random weights (or without its text cache) without being told to."""
+
+
+class ConfigChangedError(ConfigError):
+    """A rerun on a workdir whose latest checkpoint was written with another config (the message lists the diff)."""
+
+
+class InputChangedError(ConfigError):
+    """A weights / cache / stats file differs from the one a checkpoint was trained with (the message names it)."""

@@ -1,0 +1,107 @@
+"""The one config loader of every command line (``train``, ``data.stats``, ``data.embed_text``, ``bench``) and
+of the tests: ml_collections' ``config_flags``, with list fields overridable as JSON.
+
+    --config=configs/real.py:variant=agra_l8 --config.train.batch_size=64 \
+        --config.data.sources='[{"name": "robot", "format": "lerobot", "path": "/data/robot"}]'
+
+``config_flags`` cannot override a list field (``data.sources``, ``mesh.rules``): this module registers a
+parser that reads a JSON list for every list-typed field. Every other type keeps ml_collections' own parser
+(``--config.data.image_size='(64, 96)'`` for a tuple, ``--config.train.allow_config_change=True`` for a bool).
+A config file defines ``get_config(arg)``; ``arg`` is what follows ``:``. Configs come back locked, so a
+misspelt field fails before anything is built.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+from typing import Any
+
+from absl import flags
+from ml_collections import config_flags
+
+from agra_jax.config.errors import ConfigError
+
+
+class JsonListParser(flags.ArgumentParser):
+    """``'[{"name": "robot", ...}, ...]'`` -> a list (JSON); a list (a config's own default) passes through."""
+
+    def parse(self, argument: Any) -> list:
+        if isinstance(argument, list | tuple):
+            return list(argument)
+        try:
+            value = json.loads(argument)
+        except json.JSONDecodeError as err:
+            raise ValueError(
+                f"expected a JSON list, e.g. '[{{\"name\": \"robot\", \"format\": \"lerobot\", \"path\": \"/data\"}}]'"
+                f" (double quotes, true/false): {err}"
+            ) from None
+        if not isinstance(value, list):
+            raise ValueError(f"expected a JSON list, got {type(value).__name__}: {argument!r}")
+        return value
+
+    def flag_type(self) -> str:
+        return "JSON list"
+
+
+def _register() -> None:
+    config_flags.register_flag_parser_for_type(list, JsonListParser())
+
+
+def define_config(
+    name: str = "config",
+    default: str | None = None,
+    help_string: str = "config file (configs/*.py[:args]); override fields with --config.a.b=value",
+    *,
+    flag_values: flags.FlagValues = flags.FLAGS,
+    sys_argv: list[str] | None = None,
+) -> flags.FlagHolder:
+    """Define the ``--config`` flag of a command line (locked config, JSON list fields)."""
+    _register()
+    return config_flags.DEFINE_config_file(
+        name, default, help_string, flag_values=flag_values, lock_config=True, sys_argv=sys_argv
+    )
+
+
+def load_config(spec: str, overrides: Sequence[str] = ()):
+    """``configs/demo.py[:arg]`` plus ``--config.a.b=value`` strings -> the locked config, parsed exactly as a
+    command line parses them (the tests and benchmarks load their configs through this)."""
+    path = spec.partition(":")[0]
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"config file {path} not found")
+    values = flags.FlagValues()
+    argv = ["load_config", f"--config={spec}"]
+    holder = define_config(flag_values=values, sys_argv=argv)
+    values(argv)
+    return apply_overrides(holder.value, overrides)
+
+
+def apply_overrides(config, overrides: Sequence[str]):
+    """Apply ``--config.a.b=value`` strings to an existing config (in place, with the command line's parsers)."""
+    argv = ["apply_overrides", *(_flag(o) for o in overrides)]
+    for item in argv[1:]:
+        _check_field(config, item.removeprefix("--config.").partition("=")[0])
+    values = flags.FlagValues()
+    _register()
+    config_flags.DEFINE_config_dict("config", config, flag_values=values, lock_config=False, sys_argv=argv)
+    values(argv)
+    return config
+
+
+def _check_field(config, key: str) -> None:
+    node = config
+    for i, part in enumerate(key.split(".")):
+        if not hasattr(node, "keys") or part not in node:
+            known = sorted(node.keys()) if hasattr(node, "keys") else []
+            where = ".".join(key.split(".")[:i]) or "the config"
+            raise ConfigError(f"override --config.{key}: {where} has no field {part!r} (fields: {known})")
+        node = node[part]
+
+
+def _flag(item: str) -> str:
+    """``a.b=v`` / ``config.a.b=v`` / ``--config.a.b=v`` -> ``--config.a.b=v``."""
+    item = item.removeprefix("--").removeprefix("config.")
+    if "=" not in item:
+        raise ValueError(f"override {item!r}: expected --config.a.b=value")
+    return f"--config.{item}"
