@@ -2,13 +2,19 @@
 stride-1 video frames, Cosmos and head lr both 1e-4, 80k steps (full data) or 40k (few-shot).
 
     python -m agra_jax.train --config=configs/sim.py:regime=few_shot --workdir=DIR --config.data.sources=...
+``scale=tiny``: the same recipe and switches in miniature (``agra_jax.config.base.miniature``).
 """
 
-from agra_jax.config_defaults import base_config, parse_arg
+from agra_jax.config.base import base_config, miniature, parse_arg
+
+TINY_STEPS = {"full": 4, "few_shot": 2}
 
 
 def get_config(arg: str | None = None):
-    args = parse_arg(arg, {"variant": "paper variant", "regime": "full | few_shot", "stage": "training stage"})
+    args = parse_arg(
+        arg,
+        {"variant": "paper variant", "regime": "full | few_shot", "stage": "training stage", "scale": "full | tiny"},
+    )
     c = base_config()
     c.name = "sim"
     c.model.variant = args.get("variant", "agra_l8")
@@ -23,5 +29,10 @@ def get_config(arg: str | None = None):
         raise ValueError(f"configs/sim.py regime={regime!r}: use full or few_shot")
     c.train.num_steps = 80_000 if regime == "full" else 40_000
     c.mesh.fsdp = 8
+    scale = args.get("scale", "full")
+    if scale == "tiny":
+        miniature(c, TINY_STEPS[regime])
+    elif scale != "full":
+        raise ValueError(f"configs/sim.py scale={scale!r}: use full or tiny")
     c.lock()
     return c
