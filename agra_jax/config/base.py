@@ -162,3 +162,32 @@ def base_config() -> ml_collections.ConfigDict:
     c.mesh.context = 1
     c.mesh.rules = [list(rule) for rule in DEFAULT_RULES]
     return c
+
+
+def miniature(c: ml_collections.ConfigDict, num_steps: int) -> ml_collections.ConfigDict:
+    """Shrink a full recipe ``c`` to CPU size in place (``configs/*.py:scale=tiny``): widths (``model.preset=tiny``,
+    the ``micro`` VAE, a 2-layer DINOv2 at 64 px, 48-wide text), image size, frame count (5; K keeps the
+    recipe's frame stride), batch and step counts. Everything else stays: text cache, ``init.*`` weights, user
+    sources and stats, stage, mesh (FSDP over every local device). fp32 compute and fast compiles: CPUs
+    emulate bf16."""
+    c.model.preset = "tiny"
+    c.model.video_dtype = c.model.head_dtype = c.vae.dtype = c.target.dtype = "float32"
+    c.model.attention_impl = "xla"
+    c.model.max_state_dim = c.model.max_action_dim = 16
+    c.vae.preset = "micro"
+    c.target.size = "tiny"
+    c.target.source = "hf"  # the miniature's DINOv2 is a transformers Dinov2Model directory
+    c.target.image_size = 64
+    c.text.max_tokens = 64
+    c.text.dim = 48  # the tiny video DiT's text input width: Qwen layers x hidden of the text encoder
+    c.data.num_frames = 5
+    c.data.action_horizon = c.model.action_horizon = (c.data.num_frames - 1) * c.data.frame_stride
+    c.data.image_size = (64, 112)
+    c.data.num_workers = 0
+    c.train.num_steps = c.train.checkpoint_every = num_steps
+    c.train.batch_size = 2
+    c.train.log_every = 1
+    c.train.keep_period = 0
+    c.train.fast_compile = True
+    c.mesh.data, c.mesh.fsdp = 1, -1
+    return c

@@ -101,9 +101,13 @@ def detect_format(state_dict: StateDict) -> str:
 
 
 def strip_net_prefix(state_dict: StateDict) -> StateDict:
-    if any(k.startswith("net.") for k in state_dict):
-        return {k[len("net.") :]: v for k, v in state_dict.items() if k.startswith("net.")}
-    return state_dict
+    """NVIDIA keys without their ``net.`` prefix; keys without it stay (and must then match a rule or the ignore
+    list: nothing is dropped unseen)."""
+    out = {k.removeprefix("net."): v for k, v in state_dict.items()}
+    if len(out) != len(state_dict):
+        both = sorted(k for k in state_dict if k.startswith("net.") and k.removeprefix("net.") in state_dict)
+        raise ValueError(f"keys present with and without the net. prefix: {both[:3]}")
+    return out
 
 
 def infer_config(state_dict: StateDict, fmt: str, **overrides) -> VideoDiTConfig:

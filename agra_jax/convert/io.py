@@ -1,10 +1,13 @@
 """Reading PyTorch state dicts safely: safetensors (file, directory, sharded index) or
-``torch.load(weights_only=True)``. Values come back as numpy arrays (bf16 stays bf16 via ml_dtypes)."""
+``torch.load(weights_only=True)`` with exactly :data:`SAFE_GLOBALS` allowed. Values come back as numpy arrays
+(bf16 stays bf16 via ml_dtypes)."""
 
 from __future__ import annotations
 
+import io
 import json
 import os
+import pickle
 from collections.abc import Mapping
 
 import numpy as np
@@ -12,6 +15,9 @@ import numpy as np
 StateDict = dict[str, np.ndarray]
 
 _TORCH_SUFFIXES = (".pt", ".pth", ".bin", ".ckpt")
+# The only non-tensor type torch.load may build from a weights file: NVIDIA's released Cosmos .pt files hold
+# Transformer-Engine ``_extra_state`` blobs as io.BytesIO (their loaders use weights_only=False for it).
+SAFE_GLOBALS = (io.BytesIO,)
 
 
 def _torch_to_numpy(tensor) -> np.ndarray:
@@ -40,11 +46,22 @@ def _read_safetensors(path: str) -> StateDict:
 
 
 def _read_torch(path: str) -> StateDict:
+    """A torch file's tensors, loaded with ``weights_only=True`` and exactly :data:`SAFE_GLOBALS` allowed.
+
+    Transformer-Engine ``*._extra_state`` entries (FP8 metadata, not parameters) are dropped; any other
+    non-tensor entry is an error naming it. Prefixes (``net.``) and buffers are the key maps' business."""
     try:
-        import torch
+        import torch  # optional: only needed for .pt files
     except ImportError as err:
         raise ImportError(f"reading {path} needs torch; convert it to safetensors or install torch") from err
-    obj = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        with torch.serialization.safe_globals(list(SAFE_GLOBALS)):
+            obj = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        raise ValueError(
+            f"{path}: torch.load(weights_only=True) refused it (only tensors, containers and "
+            f"{[g.__name__ for g in SAFE_GLOBALS]} are allowed; never weights_only=False): {str(err)[-400:]}"
+        ) from err
     for key in ("state_dict", "model", "module", "ema"):
         if isinstance(obj, Mapping) and key in obj and isinstance(obj[key], Mapping):
             obj = obj[key]
@@ -53,9 +70,10 @@ def _read_torch(path: str) -> StateDict:
         raise ValueError(f"{path}: expected a state dict (mapping of name -> tensor), got {type(obj).__name__}")
     out: StateDict = {}
     for name, value in obj.items():
-        if hasattr(value, "detach"):
+        if isinstance(value, torch.Tensor):
             out[name] = _torch_to_numpy(value)
-        # non-tensor entries (TE `_extra_state` blobs, counters) are dropped by the key maps' ignore list
+        elif not name.endswith("_extra_state"):
+            raise ValueError(f"{path}: entry {name!r} is a {type(value).__name__}, not a tensor")
     return out
 
 

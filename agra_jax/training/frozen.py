@@ -2,13 +2,12 @@
 
 Weights come from ``config.init.*``: a PyTorch file/directory (converted on the fly, strict), a
 ``python -m agra_jax.convert to-jax`` directory, or -- for ``init.checkpoint`` -- an earlier stage's
-checkpoint step directory. Empty paths mean random initialisation, which is logged loudly for the
-frozen encoders (no pretrained weights can be downloaded here; the toy-world demo runs that way).
+checkpoint step directory (:mod:`agra_jax.training.weights` checks kind and architecture). Empty paths mean
+random initialisation, allowed only with ``init.allow_random`` (:mod:`agra_jax.training.inputs`) and logged.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from typing import Any
 
@@ -20,41 +19,12 @@ import numpy as np
 from agra_jax.config.errors import ConfigError
 from agra_jax.data.text import load_text_table
 from agra_jax.models import vae as vae_lib
+from agra_jax.models.target_encoders import abstract_params as target_abstract_params
 from agra_jax.models.target_encoders import init_target_encoder
 from agra_jax.training.mesh import unbox
+from agra_jax.training.weights import load_checked
 
 log = logging.getLogger("agra_jax.train")
-
-# Fields that do not change the parameter tree (compute choices): ignored when matching configs.
-_COMPUTE_FIELDS = {"dtype", "param_dtype", "remat", "attention_impl", "qk_norm_eps"}
-
-
-def _load_weights(kind: str, path: str, **overrides: Any):
-    """``(config dict, params)``; ``overrides`` go to the PyTorch loader (``param_dtype="float32"`` keeps the
-    file's values exact: the VAE / encoder loaders default to bf16, and the caller casts to the run's dtype)."""
-    from agra_jax.convert import load_torch
-    from agra_jax.convert.jax_params import is_converted, load_converted
-
-    if is_converted(path):
-        _, cfg, params = load_converted(path, expected_kind=kind)
-        return cfg, params
-    module, variables = load_torch(kind, path, **overrides)
-    return dataclasses.asdict(module.cfg), variables["params"]
-
-
-def _check_same_architecture(what: str, loaded: dict, expected: Any, path: str) -> None:
-    want = dataclasses.asdict(expected)
-    diff = {
-        k: (loaded[k], want[k])
-        for k in want
-        if k in loaded and k not in _COMPUTE_FIELDS and _norm(loaded[k]) != _norm(want[k])
-    }
-    if diff:
-        raise ConfigError(f"{what} weights at {path} do not match the configured architecture: {diff} (loaded, config)")
-
-
-def _norm(v: Any) -> Any:
-    return tuple(v) if isinstance(v, list | tuple) else v
 
 
 def _cast(tree: Any, dtype: str) -> Any:
@@ -64,8 +34,8 @@ def _cast(tree: Any, dtype: str) -> Any:
 def vae_params(config, vae_cfg) -> Any:
     """Frozen VAE parameters from ``init.vae`` (or a seeded random init), in ``vae.dtype``."""
     if config.init.vae:
-        cfg, params = _load_weights("wan_vae", config.init.vae, param_dtype="float32")
-        _check_same_architecture("init.vae", cfg, vae_cfg, config.init.vae)
+        abstract = vae_lib.abstract_params(vae_cfg)
+        params = load_checked("wan_vae", config.init.vae, "init.vae", vae_cfg, abstract, param_dtype="float32")
     else:
         log.warning("init.vae is empty: the Wan2.1 VAE is RANDOMLY initialised (fine for the toy world only)")
         params = unbox(vae_lib.init_vae(vae_cfg, jax.random.PRNGKey(config.train.seed + 1))[1])["params"]
@@ -75,8 +45,10 @@ def vae_params(config, vae_cfg) -> Any:
 def target_params(config, spec) -> Any:
     """Frozen AGRA target-encoder parameters from ``init.target`` (or a seeded random init)."""
     if config.init.target:
-        cfg, params = _load_weights(spec.kind, config.init.target, param_dtype="float32")
-        _check_same_architecture("init.target", cfg, spec.encoder, config.init.target)
+        abstract = target_abstract_params(spec.encoder)
+        params = load_checked(
+            spec.kind, config.init.target, "init.target", spec.encoder, abstract, param_dtype="float32"
+        )
     else:
         log.warning("init.target is empty: the %s target encoder is RANDOMLY initialised", spec.kind)
         params = unbox(init_target_encoder(spec.encoder, jax.random.PRNGKey(config.train.seed + 2))[1])
@@ -132,8 +104,8 @@ def load_initial_params(task, state):
     if config.init.video_dit and "video_dit" in from_checkpoint:
         log.info("init.video_dit=%s not read: init.checkpoint holds the video DiT", config.init.video_dit)
     elif config.init.video_dit:
-        cfg, params = _load_weights("cosmos", config.init.video_dit)
-        _check_same_architecture("init.video_dit", cfg, task.cfg.video, config.init.video_dit)
+        abstract = state.params["video_dit"]
+        params = load_checked("cosmos", config.init.video_dit, "init.video_dit", task.cfg.video, abstract)
         state = _replace_group(state, "video_dit", params, f"init.video_dit={config.init.video_dit}")
         log.info("initialised video_dit from %s", config.init.video_dit)
     for group, params in from_checkpoint.items():

@@ -124,19 +124,19 @@ def test_bf16_export_loads(tmp_path):
 def test_to_jax_output_is_accepted_by_init_fields(tmp_path):
     """The training config's ``init.*`` reader takes the directory and checks the architecture."""
     from agra_jax.config.errors import ConfigError
-    from agra_jax.training.frozen import _check_same_architecture, _load_weights
+    from agra_jax.models.vae import abstract_params, vae_config
+    from agra_jax.training.weights import load_checked, load_weights
 
     model, _ = _wan_vae()
     model.save_pretrained(tmp_path / "src")
     main(["to-jax", "--kind=wan_vae", f"--src={tmp_path / 'src'}", f"--out={tmp_path / 'jax'}"])
-    cfg, params = _load_weights("wan_vae", str(tmp_path / "jax"))
-    from agra_jax.models.vae import vae_config
-
-    _check_same_architecture("init.vae", cfg, vae_config("tiny").replace(base_dim=8, dim_mult=(1, 2, 2, 2)), "x")
-    with pytest.raises(ConfigError, match="base_dim"):
-        _check_same_architecture("init.vae", cfg, vae_config("tiny"), str(tmp_path / "jax"))
-    with pytest.raises(ValueError, match="holds 'wan_vae' weights, expected 'cosmos'"):
-        _load_weights("cosmos", str(tmp_path / "jax"))
+    conv = str(tmp_path / "jax")
+    fits = vae_config("tiny").replace(base_dim=8, dim_mult=(1, 2, 2, 2))
+    load_checked("wan_vae", conv, "init.vae", fits, abstract_params(fits))
+    with pytest.raises(ConfigError, match=r"init.vae=.*jax does not match .*first mismatching tensor .*base_dim"):
+        load_checked("wan_vae", conv, "init.vae", vae_config("tiny"), abstract_params(vae_config("tiny")))
+    with pytest.raises(ConfigError, match="holds 'wan_vae' weights, expected 'cosmos'"):
+        load_weights("cosmos", conv, "init.video_dit")
 
 
 def test_unknown_kind_and_mismatched_config(tmp_path, capsys):

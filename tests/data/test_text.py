@@ -1,5 +1,7 @@
 """Cosmos-Reason1 text embeddings on a tiny random Qwen2.5-VL: equal to diffusers' Cosmos2.5 prompt encoder;
-the embed_text command writes a cache that the table loader reorders to the pipeline's instruction ids."""
+the embed_text command writes a cache that the one table loader (``load_text_table``: training, policy, eval,
+export) reorders to the pipeline's instruction ids; bad caches and a tokenizer without a chat template fail
+naming what is wrong (issue 24, item 1)."""
 
 import json
 import subprocess
@@ -11,11 +13,14 @@ import pytest
 torch = pytest.importorskip("torch")
 transformers = pytest.importorskip("transformers")
 
+import ml_collections  # noqa: E402
+
+from agra_jax.config.errors import ConfigError, MissingInputError  # noqa: E402
 from agra_jax.data.config import DataError  # noqa: E402
 from agra_jax.data.embed_text import load_encoder  # noqa: E402
-from agra_jax.data.pipeline import instruction_table, make_train_iterator  # noqa: E402
+from agra_jax.data.pipeline import instruction_vocab, make_train_iterator  # noqa: E402
 from agra_jax.data.synthetic import TASKS, write_lerobot  # noqa: E402
-from agra_jax.data.text import encode, load_text_table  # noqa: E402
+from agra_jax.data.text import encode, load_text_table, save_text_cache  # noqa: E402
 
 # Qwen2-VL / Qwen2.5-VL chat template (text parts; vision placeholders as in the released tokenizer)
 TEMPLATE = (
@@ -30,6 +35,11 @@ TEMPLATE = (
 WORDS = "you are a helpful assistant who will provide prompts to an image generator. pick the red cube open drawer"
 TEXTS = ["pick the red cube", "open the drawer", "pick the drawer"]
 MAX_LEN = 40
+
+
+def text_cfg(path: str, max_tokens: int = MAX_LEN, dim: int = 72, kind: str = "cache"):
+    """A run's ``config.text`` block."""
+    return ml_collections.ConfigDict(dict(kind=kind, path=path, max_tokens=max_tokens, dim=dim))
 
 
 @pytest.fixture(scope="module")
@@ -85,13 +95,13 @@ def test_cli_cache_and_table(encoder_dir, tmp_path):
         check=True, capture_output=True, env={"PATH": "/usr/bin:/bin", "HF_HUB_OFFLINE": "1"},
     )  # fmt: skip
     assert json.load(open(out / "instructions.json")) == sorted(TEXTS)
-    table = load_text_table(str(out), ["pick the red cube", "open the drawer"])
+    table = load_text_table(text_cfg(str(out)), ["pick the red cube", "open the drawer"])
     model, tok = load_encoder(encoder_dir, torch_dtype="float32")
     ref = encode(["pick the red cube", "open the drawer"], model, tok, max_length=MAX_LEN)
     assert table.shape == (2, MAX_LEN, 72) and table.dtype == np.float16
     np.testing.assert_allclose(table.astype(np.float32), ref, atol=1e-2)
-    with pytest.raises(DataError, match="lacks 1 instruction"):
-        load_text_table(str(out), ["pick the red cube", "close the box"])
+    with pytest.raises(DataError, match=r"lacks 1 instruction\(s\) of the data, e.g. \['close the box'\]"):
+        load_text_table(text_cfg(str(out)), ["pick the red cube", "close the box"])
     # the pipeline's ids index the table: a LeRobot dataset whose tasks are TASKS
     root = write_lerobot(str(tmp_path / "ds"), [4, 3])
     cfg = {
@@ -101,9 +111,44 @@ def test_cli_cache_and_table(encoder_dir, tmp_path):
         "num_frames": 2,
         "action_horizon": 2,
     }
-    full = instruction_table(cfg, str(out))
+    full = load_text_table(text_cfg(str(out)), instruction_vocab(cfg))
     b = next(make_train_iterator(cfg, batch_size_per_process=4, process_index=0, process_count=1, seed=0))
     for i in range(4):
         text = TASKS[int(b["episode_index"][i]) % 2]
         order = ["pick the red cube", "open the drawer"]  # the rows of `table` above
         np.testing.assert_array_equal(full[b["instruction_id"][i]], table[order.index(text)])
+
+
+def test_cache_errors_name_the_problem(tmp_path):
+    texts = ["open the drawer", "pick the red cube"]
+    rows = np.random.default_rng(0).standard_normal((2, 6, 8)).astype(np.float32)
+    save_text_cache(str(tmp_path / "c"), texts, rows)
+    table = load_text_table(text_cfg(str(tmp_path / "c"), 6, 8), texts)
+    assert isinstance(table, np.memmap) and table.shape == (2, 6, 8)  # the cache's own order: memory-mapped
+    np.testing.assert_array_equal(load_text_table(text_cfg(str(tmp_path / "c"), 6, 8), texts[::-1]), table[::-1])
+    with pytest.raises(ConfigError, match=r"\[L, D\] = \(6, 8\) rows but \(text.max_tokens, text.dim\) = \(6, 9\)"):
+        load_text_table(text_cfg(str(tmp_path / "c"), 6, 9), texts)
+    (tmp_path / "half").mkdir()
+    (tmp_path / "half" / "instructions.json").write_text(json.dumps(texts))
+    with pytest.raises(DataError, match=r"lacks \['embeddings.npy'\]: write it with `python -m agra_jax.data.embed"):
+        load_text_table(text_cfg(str(tmp_path / "half"), 6, 8), texts)
+    with pytest.raises(MissingInputError, match="text.path is empty"):
+        load_text_table(text_cfg("", 6, 8), texts)
+    hashed = load_text_table(text_cfg("", 6, 8), texts, allow_random=True)  # init.allow_random: hashed stand-in
+    assert hashed.shape == (2, 6, 8) and np.abs(hashed).sum() > 0
+    (tmp_path / "c" / "instructions.json").write_text(json.dumps(texts + ["a third"]))
+    with pytest.raises(DataError, match=r"shape \(2, 6, 8\), expected \[3 \(instructions.json\), L, D\]"):
+        load_text_table(text_cfg(str(tmp_path / "c"), 6, 8), texts)
+
+
+def test_tokenizer_without_chat_template_fails_before_the_model_loads(encoder_dir, tmp_path):
+    from transformers import AutoTokenizer
+
+    tok = AutoTokenizer.from_pretrained(encoder_dir)
+    tok.chat_template = None
+    tok.save_pretrained(tmp_path / "plain")
+    (tmp_path / "plain" / "chat_template.jinja").unlink(missing_ok=True)
+    with pytest.raises(ConfigError, match=rf"tokenizer {tmp_path / 'plain'} has no chat template"):
+        load_encoder(str(tmp_path / "missing_model"), str(tmp_path / "plain"))
+    with pytest.raises(ConfigError, match="no chat template"):
+        encode(["open the drawer"], None, AutoTokenizer.from_pretrained(tmp_path / "plain"))
