@@ -50,13 +50,13 @@ def file_fingerprint(path: str) -> dict:
 
 
 def path_fingerprint(path: str, names: tuple[str, ...] | None = None) -> dict:
-    """``{"path": abs path, "files": {relative name: file_fingerprint}}`` of a file or of a directory's files
-    (``names`` only, when given; else every regular file below it, hidden ones skipped)."""
+    """``{"path": abs path, "files": {relative name: file_fingerprint}}`` of a directory's files (``names`` only,
+    when given; else every regular file below it, hidden ones skipped), or of one file (name ``""``)."""
     path = os.path.abspath(path)
     if not os.path.exists(path):
         raise FileNotFoundError(f"{path} not found")
     if os.path.isfile(path):
-        return {"path": path, "files": {os.path.basename(path): file_fingerprint(path)}}
+        return {"path": path, "files": {"": file_fingerprint(path)}}  # "": the path itself
     if names is None:
         rels = []
         for root, dirs, files in os.walk(path):
@@ -110,7 +110,8 @@ def changes(recorded: Mapping[str, dict], current: Mapping[str, dict]) -> list[s
         for name in sorted(set(old["files"]) | set(new["files"])):
             a, b = old["files"].get(name), new["files"].get(name)
             if a != b:
-                lines.append(f"{field}: {os.path.join(new['path'], name)} changed ({_file_change(a, b)})")
+                where = os.path.join(new["path"], name) if name else new["path"]
+                lines.append(f"{field}: {where} changed ({_file_change(a, b)})")
     return lines
 
 
