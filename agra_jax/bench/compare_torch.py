@@ -40,8 +40,8 @@ def small_wam_config(config) -> tuple[WAMConfig, tuple[int, int, int], int]:
 
     The remat policies stay the config's: they are a speed choice of the JAX side (the demo's ``save_attn``
     is faster on CPU than keeping every residual), the torch reference keeps its activations."""
-    from agra_jax.models import vae as vae_lib
     from agra_jax.config.typed import wam_config_from
+    from agra_jax.models import vae as vae_lib
 
     cfg = wam_config_from(config)
     cfg = cfg.replace(

@@ -34,9 +34,9 @@ def bench_infer(
 
     ``compile_options`` go to XLA (tests pass fast ones).
     """
+    from agra_jax.config.typed import wam_config_from
     from agra_jax.models import vae as vae_lib
     from agra_jax.models.wam import init_wam, sample_actions
-    from agra_jax.config.typed import wam_config_from
 
     cfg = wam_config_from(config)
     vae_cfg = vae_lib.vae_config(config.vae.preset, param_dtype=config.vae.dtype, dtype=config.vae.dtype)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from collections.abc import Sequence
 from typing import Any
 
@@ -57,11 +58,29 @@ def define_config(
     flag_values: flags.FlagValues = flags.FLAGS,
     sys_argv: list[str] | None = None,
 ) -> flags.FlagHolder:
-    """Define the ``--config`` flag of a command line (locked config, JSON list fields)."""
+    """Define the ``--config`` flag of a command line (locked config, JSON list fields, overrides of fields the
+    config lacks named before any is parsed)."""
     _register()
-    return config_flags.DEFINE_config_file(
+    holder = config_flags.DEFINE_config_file(
         name, default, help_string, flag_values=flag_values, lock_config=True, sys_argv=sys_argv
     )
+    flag_values[name].parser = _CheckedFileParser(name, sys_argv)
+    return holder
+
+
+class _CheckedFileParser(config_flags.config_flags.ConfigFileFlagParser):
+    """The config file parser, then a check that every ``--<name>.a.b`` on the command line names a field."""
+
+    def __init__(self, name: str, sys_argv: list[str] | None):
+        super().__init__(name=name, lock_config=True)
+        self._argv = sys_argv
+
+    def parse(self, path):
+        config = super().parse(path)
+        for arg in sys.argv if self._argv is None else self._argv:
+            if arg.startswith(f"--{self.name}."):
+                _check_field(config, arg[len(self.name) + 3 :].partition("=")[0])
+        return config
 
 
 def load_config(spec: str, overrides: Sequence[str] = ()):
@@ -73,7 +92,7 @@ def load_config(spec: str, overrides: Sequence[str] = ()):
     values = flags.FlagValues()
     argv = ["load_config", f"--config={spec}"]
     holder = define_config(flag_values=values, sys_argv=argv)
-    values(argv)
+    _parse(values, argv)
     return apply_overrides(holder.value, overrides)
 
 
@@ -85,8 +104,20 @@ def apply_overrides(config, overrides: Sequence[str]):
     values = flags.FlagValues()
     _register()
     config_flags.DEFINE_config_dict("config", config, flag_values=values, lock_config=False, sys_argv=argv)
-    values(argv)
+    _parse(values, argv)
     return config
+
+
+def _parse(values: flags.FlagValues, argv: list[str]) -> None:
+    """Parse like a command line, but raise the config's own error (a ValueError naming the field or the file's
+    failure) rather than absl's wrapper, for Python callers."""
+    try:
+        values(argv)
+    except flags.IllegalFlagValueError as err:
+        cause = err.__context__
+        if isinstance(cause, ValueError):
+            raise cause from err
+        raise ConfigError(str(err)) from err
 
 
 def _check_field(config, key: str) -> None:

@@ -60,9 +60,9 @@ def test_json_sources_on_every_config(name, sources):
 
 
 def test_bad_sources_are_named():
-    with pytest.raises(Exception, match="expected a JSON list"):
+    with pytest.raises(ValueError, match="expected a JSON list"):
         config_file("demo", "", '--config.data.sources={"name": "robot"}')
-    with pytest.raises(Exception, match="double quotes"):
+    with pytest.raises(ValueError, match="double quotes"):
         config_file("demo", "", "--config.data.sources=[{'name': 'robot'}]")
     typo = [{"name": "r", "format": "lerobot", "path": "/d", "fps": 3}]
     config = config_file("demo", "", f"--config.data.sources={json.dumps(typo)}")
@@ -128,3 +128,7 @@ def test_stats_command_takes_json_sources(tmp_path):
     )  # fmt: skip
     assert run.returncode == 0, run.stderr[-2000:]
     assert list(json.load(open(out))["sources"]) == ["mine"]
+    typo = subprocess.run([sys.executable, "-m", "agra_jax.data.stats", "--config=configs/demo.py",
+                           f"--config.data.source={sources}", f"--out={out}"],
+                          cwd=REPO, capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert typo.returncode != 0 and "override --config.data.source: data has no field 'source'" in typo.stderr

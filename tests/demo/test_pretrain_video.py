@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from agra_jax.data.hashed_text import hashed_text_table
 from agra_jax.demo import pretrain_video
 from agra_jax.demo.fit_vae import MICRO_VAE
 from agra_jax.demo.pretrain_video import MICRO_COSMOS, train_command
@@ -23,8 +24,8 @@ from agra_jax.models.wam import condition_mask, frame_sigma, init_wam
 from agra_jax.models.wam_config import wam_config
 from agra_jax.toyworld.env import ToyWorldEnv
 from agra_jax.toyworld.expert import expert_episode
-from agra_jax.training.frozen import _check_same_architecture, _load_weights, vae_params
-from agra_jax.data.hashed_text import hashed_text_table
+from agra_jax.training.frozen import vae_params
+from agra_jax.training.weights import check_architecture, load_weights
 from tests.helpers import config_file, vae_init_config
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -63,9 +64,9 @@ def test_shipped_micro_cosmos_predicts_toy_world_video():
     assert record["steps"] > 0 and record["data_seed"] != 0  # never the demo's training data (seed 0)
     config = _demo_config()
     wam = wam_config("toy")
-    cfg, pretrained = _load_weights("cosmos", MICRO_COSMOS)  # what init.video_dit does
-    _check_same_architecture("init.video_dit", cfg, wam.video, MICRO_COSMOS)
+    cfg, pretrained = load_weights("cosmos", MICRO_COSMOS, "init.video_dit")  # what init.video_dit does
     random = init_wam(wam, jax.random.PRNGKey(0))[1]["video_dit"]
+    check_architecture("init.video_dit", MICRO_COSMOS, cfg, pretrained, wam.video, random)
     assert jax.tree_util.tree_structure(random) == jax.tree_util.tree_structure(pretrained)
 
     x0, text = _held_out_clips(config)
@@ -102,7 +103,7 @@ def test_shipped_micro_cosmos_loads_in_diffusers():
     diffusers = pytest.importorskip("diffusers")
     model, info = diffusers.CosmosTransformer3DModel.from_pretrained(MICRO_COSMOS, output_loading_info=True)
     assert not any(info[k] for k in ("missing_keys", "unexpected_keys", "mismatched_keys")), info
-    ours = _load_weights("cosmos", MICRO_COSMOS)[1]
+    ours = load_weights("cosmos", MICRO_COSMOS, "init.video_dit")[1]
     assert sum(p.numel() for p in model.parameters()) == sum(x.size for x in jax.tree_util.tree_leaves(ours))
 
 
@@ -141,7 +142,7 @@ def test_pretrain_writes_a_video_dit_the_demo_loads(tmp_path, monkeypatch):
         record = json.load(fh)
     assert record["steps"] == 2 and record["data_seed"] == 7 and record["loss_video"][-1][0] == 2
     assert "--config.train.stage=video_only" in record["command"]
-    cfg, params = _load_weights("cosmos", out)
-    _check_same_architecture("init.video_dit", cfg, wam_config("toy").video, out)
-    shipped = _load_weights("cosmos", MICRO_COSMOS)[1]
+    cfg, params = load_weights("cosmos", out, "init.video_dit")
+    shipped = load_weights("cosmos", MICRO_COSMOS, "init.video_dit")[1]
+    check_architecture("init.video_dit", out, cfg, params, wam_config("toy").video, shipped)
     assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(shipped)

@@ -68,8 +68,8 @@ def test_earlier_stage_checkpoint_wins_over_the_base_video_weights(tmp_path, mon
             return dataclasses.replace(self, **kw)
 
     reads = []
-    real_load = frozen._load_weights
-    monkeypatch.setattr(frozen, "_load_weights", lambda *a: reads.append(a) or real_load(*a))
+    real_load = frozen.load_checked
+    monkeypatch.setattr(frozen, "load_checked", lambda *a, **k: reads.append(a) or real_load(*a, **k))
     loaded = load_initial_params(task, State(params)).params
     assert reads == []  # the checkpoint holds the video DiT: init.video_dit is not read
     assert loaded.keys() == params.keys() and "video_dit" in loaded
