@@ -116,6 +116,11 @@ def open_mixture(data_config, *, require_stats: bool = True) -> Mixture:
     for i, src in enumerate(sources):
         modes = cfg.norm_modes(i) if require_stats else {}
         where = f"source {src.name} (stats file {cfg.stats_path or '<none: set data.stats_path>'})"
+        if stats and src.name not in stats and set(modes.values()) - {"identity"}:
+            raise DataError(
+                f"stats file {cfg.stats_path} holds sources {sorted(stats)}, not {src.name!r}: it was written for "
+                "another mixture; run `python -m agra_jax.data.stats --config=<this config>`"
+            )
         dims = {"state": src.state_dim, "action": src.action_dim}
         normalizers.append(Normalizer(stats.get(src.name), modes, dims, src.key_slices, where))
     vocab = sorted(set().union(*(src.instructions() for src in sources)))

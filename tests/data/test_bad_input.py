@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from agra_jax.data.config import DataError, SourceConfig
+from agra_jax.data.normalize import compute_stats
 from agra_jax.data.pipeline import make_train_iterator
 from agra_jax.data.sources.lerobot import LeRobotSource
 from agra_jax.data.synthetic import action_of, frame_image, write_lerobot, write_video
@@ -95,7 +96,13 @@ def test_missing_stats(root, tmp_path):
     with pytest.raises(DataError, match=r"stats file .*nope.json not found"):
         make_train_iterator(dict(cfg, stats_path=str(tmp_path / "nope.json")), **kw)
     json.dump({"format": "agra_jax.stats/1", "sources": {"other": {}}}, open(tmp_path / "s.json", "w"))
-    with pytest.raises(DataError, match=r"source toy \(stats file .*s.json\): no normalisation stats"):
+    with pytest.raises(DataError, match=r"stats file .*s.json holds sources \['other'\], not 'toy': it was written "
+                       "for another mixture"):  # fmt: skip
+        make_train_iterator(dict(cfg, stats_path=str(tmp_path / "s.json")), **kw)
+    stats = json.load(open(tmp_path / "s.json"))
+    stats["sources"]["toy"] = {g: compute_stats(np.zeros((3, 2))) for g in ("state", "action")}  # same name, 2 dims
+    json.dump(stats, open(tmp_path / "s.json", "w"))
+    with pytest.raises(DataError, match=r"source toy \(stats file .*s.json\): state stats have 2 dims, the data has 5"):
         make_train_iterator(dict(cfg, stats_path=str(tmp_path / "s.json")), **kw)
 
 
