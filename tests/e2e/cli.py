@@ -23,7 +23,7 @@ def env() -> dict[str, str]:
     out["PYTHONPATH"] = os.pathsep.join(filter(None, (str(REPO), out.get("PYTHONPATH", ""))))
     out["XLA_FLAGS"] = "--xla_force_host_platform_device_count=1"
     out["JAX_PLATFORMS"] = "cpu"
-    out["JAX_COMPILATION_CACHE_DIR"] = xla_cache()  # entry points that set no cache of their own (serve, eval)
+    out["JAX_COMPILATION_CACHE_DIR"] = out["AGRA_JAX_CACHE_DIR"] = xla_cache()  # serve/eval: jax's own; bench: ours
     out["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
     out["HF_HUB_OFFLINE"] = out["TRANSFORMERS_OFFLINE"] = "1"
     return out

@@ -104,21 +104,22 @@ def _stage_args(prepared, weights: dict[str, str], workdir: str, stage: str, pre
 
 @pytest.fixture(scope="module")
 def trained(miniature, prepared):
-    """Both chains of three stages, side by side (two processes on two cores): ``{source: {stage: workdir}}``."""
+    """Both chains of three stages: ``{source: {stage: workdir}}``. Staggered by one stage on the two cores, so
+    the ``to-jax`` chain's stage compiles nothing new (the persistent cache holds what the other chain compiled)."""
     weights = {
         "torch": {k: miniature[k] for k in ("cosmos", "wan_vae", "dinov2")},
         "jax": {k: prepared[f"jax_{k}"] for k in ("cosmos", "wan_vae", "dinov2")},
     }
-    runs = {src: {} for src in weights}
-    previous = dict.fromkeys(weights, "")
-    for stage in STAGES:
-        procs = {}
-        for src, w in weights.items():
-            workdir = os.path.join(prepared["work"], src, stage)
-            procs[src] = cli.start(_stage_args(prepared, w, workdir, stage, previous[src]), f"{workdir}.log")
-            runs[src][stage] = workdir
-            previous[src] = workdir
-        for proc in procs.values():
+    runs = {src: {s: os.path.join(prepared["work"], src, s) for s in STAGES} for src in weights}
+
+    def start(src: str, i: int):
+        previous = runs[src][STAGES[i - 1]] if i else ""
+        workdir = runs[src][STAGES[i]]
+        return cli.start(_stage_args(prepared, weights[src], workdir, STAGES[i], previous), f"{workdir}.log")
+
+    for i in range(len(STAGES) + 1):
+        procs = ([start("torch", i)] if i < len(STAGES) else []) + ([start("jax", i - 1)] if i else [])
+        for proc in procs:
             cli.wait(proc)
     return runs
 
@@ -131,8 +132,8 @@ def _metrics(workdir: str) -> list[dict]:
 def test_stats_and_text_cache_by_their_command_lines(prepared):
     """The stats file holds both sources; the text cache holds the mixture's instructions at [L, D] = (64, 48)."""
     with open(prepared["stats"]) as fh:
-        stats = json.load(fh)
-    assert set(stats) >= {"robot", "rlds_robot"}
+        stats = json.load(fh)["sources"]
+    assert set(stats) == {"robot", "rlds_robot"}
     assert len(stats["robot"]["state"]["mean"]) == 5 and len(stats["rlds_robot"]["action"]["mean"]) == 2
     with open(os.path.join(prepared["text"], "instructions.json")) as fh:
         instructions = json.load(fh)
@@ -151,9 +152,9 @@ def test_three_stages_from_torch_and_from_to_jax_dirs_agree(trained):
             assert np.isfinite(a["loss"]), (stage, a)
             np.testing.assert_allclose(a["loss"], b["loss"], rtol=1e-6, err_msg=stage)
     first = {stage: _metrics(trained["torch"][stage])[0] for stage in STAGES}
-    assert "loss_action" not in first["video_only"] and first["video_only"]["loss_agra"] > 0
-    assert {"loss_video", "loss_action", "loss_agra"} <= set(first["joint"])
-    assert "loss_video" not in first["head_finetune"] and first["head_finetune"]["loss_action"] > 0
+    assert first["video_only"].get("loss_action") is None and first["video_only"]["loss_agra"] > 0
+    assert all(first["joint"][k] > 0 for k in ("loss_video", "loss_action", "loss_agra"))
+    assert first["head_finetune"].get("loss_video") is None and first["head_finetune"]["loss_action"] > 0
 
 
 def test_stages_continue_from_init_checkpoint(trained):
