@@ -8,6 +8,7 @@ locked: a typo in ``--config.a.b=value`` fails before anything compiles.
 from __future__ import annotations
 
 import ml_collections
+from ml_collections import config_dict
 
 from agra_jax.training.mesh import DEFAULT_RULES
 
@@ -48,14 +49,19 @@ def base_config() -> ml_collections.ConfigDict:
     c.model.max_state_dim = 64
     c.model.max_action_dim = 32
     c.model.num_embodiments = 32
+    # sweeps (None: the variant's): video layers aligned by AGRA / tapped by the bridge (this video DiT's indices),
+    # one Proj for all taps or one per tap; e.g. --config.model.bridge_taps='(1, 5)' --config.model.bridge_shared=False
+    c.model.agra_layers = config_dict.placeholder(tuple)
+    c.model.bridge_taps = config_dict.placeholder(tuple)
+    c.model.bridge_shared = config_dict.placeholder(bool)
 
     c.vae = ml_collections.ConfigDict()
     c.vae.preset = "wan2.1"
     c.vae.dtype = "bfloat16"
 
     c.target = ml_collections.ConfigDict()
-    c.target.kind = "dinov2"  # dinov2 | siglip | segmentation (toy world ground truth)
-    c.target.size = "l"  # DINOv2 s | b | l | g ; SigLIP model name for kind=siglip
+    c.target.kind = ""  # "" (the variant's: dinov2 | siglip) | dinov2 | siglip | segmentation (toy world truth)
+    c.target.size = ""  # "" (DINOv2 l, SigLIP so400m) | DINOv2 s | b | l | g | SigLIP model name for kind=siglip
     c.target.registers = False
     c.target.source = "official"  # where the weights come from: official | hf (position-embedding resize rule)
     c.target.image_size = 448
@@ -88,6 +94,7 @@ def base_config() -> ml_collections.ConfigDict:
 
     c.train = ml_collections.ConfigDict()
     c.train.stage = "joint"  # video_only | joint | head_finetune
+    c.train.video_only_agra = False  # video_only trains L_vid alone (the paper); True adds the variant's AGRA term
     c.train.num_steps = 60_000
     c.train.batch_size = 256
     c.train.seed = 0

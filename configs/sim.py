@@ -1,5 +1,6 @@
 """RoboCasa GR1 simulation recipe (appendix): 29-DoF joint-space state/actions, K = 16 actions with
-stride-1 video frames, Cosmos and head lr both 1e-4, 80k steps (full data) or 40k (few-shot).
+stride-1 video frames, Cosmos and head lr both 1e-4, 80k steps (full data) or 40k (few-shot);
+``stage=video_only`` (the pure-video adaptation before them) 5k.
 
     python -m agra_jax.train --config=configs/sim.py:regime=few_shot --workdir=DIR --config.data.sources=...
 """
@@ -22,6 +23,8 @@ def get_config(arg: str | None = None):
     if regime not in ("full", "few_shot"):
         raise ValueError(f"configs/sim.py regime={regime!r}: use full or few_shot")
     c.train.num_steps = 80_000 if regime == "full" else 40_000
+    if c.train.stage == "video_only":  # the short pure-video adaptation before the joint stage (~4-5k steps)
+        c.train.num_steps = 5_000
     c.mesh.fsdp = 8
     c.lock()
     return c

@@ -89,8 +89,8 @@ def video_rules(prefix: str = "video_dit") -> list[Rule]:
 
 def rules(cfg: WAMConfig) -> list[Rule]:
     """The full table for ``cfg`` (the bridge's shared / per-tap layout changes its keys)."""
-    single = cfg.bridge.mode == "single"
-    table = video_rules() + bridge_rules(cfg.bridge.shared or single) + action_dit_rules()
+    per_tap = cfg.bridge.per_tap(cfg.video.num_layers, cfg.action.num_blocks)
+    table = video_rules() + bridge_rules(shared=not per_tap) + action_dit_rules()
     return table + (projector_rules() if cfg.agra else [])
 
 

@@ -17,7 +17,8 @@ run can repeat; video prediction on toy clips alone leaves the micro DiT ignorin
 loss is the same to 6 digits with another clip's instruction, and a grounding probe is at chance). So the
 pretraining also aligns the paper's layer 8 (``agra_l8``, the head's sigma = 1 pass) to the instruction-dependent
 segmentation target (``target.instructed_weight``: the instructed object and box as classes of their own) at
-``model.lambda_agra = --grounding``; ``--grounding=0`` is the plain video pretraining (``variant=wam``).
+``model.lambda_agra = --grounding``, switched on in this stage by ``train.video_only_agra=True`` (the paper's stage 1,
+the default, trains L_vid alone); ``--grounding=0`` is the plain video pretraining (``variant=wam``).
 
 ``--out`` receives that export's ``video_dit`` directory (a diffusers ``CosmosTransformer3DModel``:
 ``config.json`` + ``diffusion_pytorch_model.safetensors``, fp32), which ``init.video_dit`` and diffusers both
@@ -56,6 +57,7 @@ def train_command(
 ) -> list[str]:
     """The ``agra_jax.train`` command line of the pretraining run; ``extra``: more ``--config.a.b=value`` flags."""
     grounded = [
+        "--config.train.video_only_agra=True",  # stage 1 trains L_vid alone unless switched
         f"--config.model.lambda_agra={grounding}",
         "--config.target.kind=segmentation",
         f"--config.target.instructed_weight={INSTRUCTED_WEIGHT}",

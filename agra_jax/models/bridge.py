@@ -5,10 +5,11 @@ twin of ``agra_jax.torch_ref.bridge.Bridge``.
 width (GR00T's ``vlln`` + ``vl_self_attention``: ``x += Attn(LN_1(x))``, ``x += FF(LN_3(x))``,
 GELU(tanh), affine LayerNorms, biases everywhere; layers under ``nn.scan``).
 
-``Bridge(cfg).apply(v, hidden)`` with ``hidden [S, B, Nv, D]``: the ``S`` source layers
-(``BridgeConfig.sources``; ``S = num_blocks`` in ``multi`` mode, 1 in ``single`` mode). One shared
-``Proj`` folds ``S`` into the batch; ``shared=False`` applies one ``Proj`` per source (``nn.vmap``).
-Returns ``G [num_blocks, B, Nv, D]`` (the single source broadcast to every block in ``single`` mode).
+``Bridge(cfg, num_blocks).apply(v, hidden)`` with ``hidden [S, B, Nv, D]``: the ``S`` tapped layers
+(``BridgeConfig.sources``; ``S`` divides ``num_blocks``). One shared ``Proj`` folds ``S`` into the batch;
+``shared=False`` applies one ``Proj_j`` per tap (``nn.vmap``, params stacked on a leading ``taps`` axis).
+Returns ``G [num_blocks, B, Nv, D]``: block ``j`` gets tap ``j S // num_blocks`` (each tap repeated over
+``num_blocks / S`` consecutive blocks; ``S = 1`` is BridgeL8).
 """
 
 from __future__ import annotations
@@ -93,6 +94,11 @@ class Proj(nn.Module):
         return x
 
 
+def num_taps(cfg: BridgeConfig, num_blocks: int) -> int:
+    """``S``: ``len(cfg.taps)``, or one per action block (Eq. l_j) when ``taps`` is None."""
+    return num_blocks if cfg.taps is None else len(cfg.taps)
+
+
 class Bridge(nn.Module):
     """See the module docstring. ``num_blocks``: action-DiT blocks (length of the output)."""
 
@@ -103,10 +109,11 @@ class Bridge(nn.Module):
     def __call__(self, hidden: jax.Array) -> jax.Array:
         cfg = self.cfg.validate()
         s, b, n, d = hidden.shape
-        want = 1 if cfg.mode == "single" else self.num_blocks
-        if s != want or d != cfg.width:
+        want = num_taps(cfg, self.num_blocks)
+        if s != want or d != cfg.width or self.num_blocks % s:
             raise ValueError(
-                f"bridge input must be [{want}, B, Nv, width={cfg.width}] ({cfg.mode} mode), got {hidden.shape}"
+                f"bridge input must be [{want} taps, B, Nv, width={cfg.width}] (taps={cfg.taps}, dividing"
+                f" num_blocks={self.num_blocks}), got {hidden.shape}"
             )
         if cfg.shared or s == 1:
             g = Proj(cfg, name="proj")(hidden.reshape(s * b, n, d)).reshape(s, b, n, d)
@@ -119,4 +126,4 @@ class Bridge(nn.Module):
                 metadata_params={nn.PARTITION_NAME: "taps"},
             )
             g = per_tap(cfg, name="proj")(hidden)
-        return jnp.broadcast_to(g, (self.num_blocks, b, n, d)) if s == 1 else g
+        return g if s == self.num_blocks else jnp.repeat(g, self.num_blocks // s, axis=0)

@@ -16,7 +16,6 @@ from agra_jax.models.layers import REMAT_POLICIES
 from agra_jax.models.video_dit_config import ConfigError, VideoDiTConfig, video_dit_config
 
 PASSES = ("action_cond", "video")
-BRIDGE_MODES = ("multi", "single")
 TARGET_ENCODERS = ("dinov2", "siglip")
 
 
@@ -113,8 +112,10 @@ class ActionDiTConfig:
 @dataclasses.dataclass(frozen=True)
 class BridgeConfig:
     """``Proj_j`` = affine LayerNorm + ``num_layers`` self-attention blocks at ``width`` (GR00T's VL
-    self-attention). ``mode="multi"``: one tap per action block (``taps`` or Eq. l_j);
-    ``mode="single"`` (BridgeL8): layer ``single_layer`` feeds every block."""
+    self-attention), applied to ``S`` tapped video layers (``taps``; ``None``: Eq. l_j, one per action
+    block). ``S`` must divide the number of action blocks ``N``; block ``j`` reads tap ``j S // N``
+    (consecutive groups: ``S = N`` one tap per block, ``S = 1`` BridgeL8's one layer for every block).
+    ``shared``: one ``Proj`` for all taps; ``False``: one ``Proj_j`` per tap (the paper's notation)."""
 
     width: int = 2048
     num_layers: int = 4
@@ -122,9 +123,7 @@ class BridgeConfig:
     head_dim: int = 64
     ff_mult: int = 4
     norm_eps: float = 1e-5
-    mode: str = "multi"
     taps: tuple[int, ...] | None = None  # None: Eq. l_j over the video depth
-    single_layer: int = 8
     shared: bool = True  # one Proj for all taps; False: one Proj per tap
     dtype: str = "float32"
     remat: str = "none"
@@ -137,23 +136,29 @@ class BridgeConfig:
                 _fail(cls, field, f"must be positive, got {getattr(self, field)}")
         if self.num_heads * self.head_dim != self.width:
             _fail(cls, "head_dim", f"num_heads * head_dim = {self.num_heads * self.head_dim} != width {self.width}")
-        if self.mode not in BRIDGE_MODES:
-            _fail(cls, "mode", f"{self.mode!r} unknown; choose one of {BRIDGE_MODES}")
+        if self.taps is not None:
+            if not self.taps:
+                _fail(cls, "taps", "must name at least one video layer (None: Eq. l_j)")
+            if len(set(self.taps)) != len(self.taps):
+                _fail(cls, "taps", f"repeats a layer: {tuple(self.taps)}")
         if self.dtype not in ("float32", "bfloat16"):
             _fail(cls, "dtype", f"must be 'float32' or 'bfloat16', got {self.dtype!r}")
         if self.remat not in REMAT_POLICIES:
             _fail(cls, "remat", f"{self.remat!r} unknown; choose one of {REMAT_POLICIES}")
         return self
 
-    def layers(self, num_video_layers: int, num_blocks: int) -> tuple[int, ...]:
-        """Video layer feeding each action block j (length ``num_blocks``)."""
-        if self.mode == "single":
-            return (self.single_layer,) * num_blocks
+    def sources(self, num_video_layers: int, num_blocks: int) -> tuple[int, ...]:
+        """The ``S`` video layers the bridge projects (its input order)."""
         return tuple(self.taps) if self.taps is not None else bridge_layers(num_video_layers, num_blocks)
 
-    def sources(self, num_video_layers: int, num_blocks: int) -> tuple[int, ...]:
-        """Video layers the bridge projects: one per block (multi) or the single layer."""
-        return (self.single_layer,) if self.mode == "single" else self.layers(num_video_layers, num_blocks)
+    def per_tap(self, num_video_layers: int, num_blocks: int) -> bool:
+        """Whether the parameters hold one ``Proj`` per tap (``shared=False`` with more than one tap)."""
+        return not self.shared and len(self.sources(num_video_layers, num_blocks)) > 1
+
+    def layers(self, num_video_layers: int, num_blocks: int) -> tuple[int, ...]:
+        """Video layer feeding each action block ``j`` (length ``num_blocks``): tap ``j S // N``."""
+        src = self.sources(num_video_layers, num_blocks)
+        return tuple(src[j * len(src) // num_blocks] for j in range(num_blocks))
 
     def replace(self, **changes: Any) -> BridgeConfig:
         return _replace(self, **changes)
@@ -234,10 +239,10 @@ class WAMConfig:
                 "action.cross_attention_dim",
                 f"{self.action.cross_attention_dim} must equal bridge.width {self.bridge.width}",
             )
-        layers = self.bridge_layers
-        if len(layers) != self.action.num_blocks:
-            _fail(cls, "bridge.taps", f"needs one layer per action block ({self.action.num_blocks}), got {layers}")
-        bad = [x for x in (*layers, *self.bridge_sources) if not 0 <= x < m]
+        sources, n = self.bridge_sources, self.action.num_blocks
+        if n % len(sources):
+            _fail(cls, "bridge.taps", f"{len(sources)} taps {sources} must divide the {n} action blocks")
+        bad = [x for x in sources if not 0 <= x < m]
         if bad:
             _fail(cls, "bridge.taps", f"layers {bad} out of range for video.num_layers={m}")
         if self.agra:
@@ -332,7 +337,7 @@ def _tiny() -> WAMConfig:
             num_future_tokens=2,
             max_seq_len=16,
         ),
-        bridge=BridgeConfig(width=video.hidden_size, num_layers=2, num_heads=2, head_dim=24, single_layer=2),
+        bridge=BridgeConfig(width=video.hidden_size, num_layers=2, num_heads=2, head_dim=24),
         agra_layers=(2,),
         target_dim=20,
         projector_dim=36,
@@ -380,7 +385,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "agra_l15": dict(agra=True, agra_layers=(15,)),
     "agra_l4_8_12": dict(agra=True, agra_layers=(4, 8, 12)),
     "agra_siglip_l8": dict(agra=True, agra_layers=(8,), target_encoder="siglip", target_dim=1152),
-    "agra_bridge_l8": dict(agra=True, agra_layers=(8,), bridge=dict(mode="single", single_layer=8)),
+    "agra_bridge_l8": dict(agra=True, agra_layers=(8,), bridge=dict(taps=(8,))),
     "shared_denoising_pass": dict(agra=True, agra_layers=(8,), head_pass="video", aligned_pass="video"),
     "agra_video_pass": dict(agra=True, agra_layers=(8,), aligned_pass="video", head_pass="action_cond"),
 }
@@ -409,7 +414,7 @@ def variant(name: str, preset: str = "real", **overrides: Any) -> WAMConfig:
         spec["target_dim"] = base.target_dim + 4  # keep tiny sizes tiny but different from DINOv2's
     if "bridge" in spec:
         b = dict(spec.pop("bridge"))
-        b["single_layer"] = _scale_layer(b["single_layer"], depth)
+        b["taps"] = tuple(_scale_layer(x, depth) for x in b["taps"])
         spec["bridge"] = base.bridge.replace(**b)
     spec.update(overrides)
     return base.replace(**spec)

@@ -1,8 +1,10 @@
 """PyTorch reference of the multi-layer bridge (``Proj_j`` = LayerNorm + self-attention transformer,
 GR00T's ``vlln`` + ``vl_self_attention``), twin of ``agra_jax.models.bridge.Bridge``.
 
-``Bridge(cfg, num_blocks)(hidden)`` with ``hidden [S, B, Nv, D]`` (S source layers) returns
-``G [num_blocks, B, Nv, D]``. Keys: ``proj.*`` (shared) or ``projs.{j}.*`` (one per tap).
+``Bridge(cfg, num_blocks)(hidden)`` with ``hidden [S, B, Nv, D]`` (``S = len(cfg.taps)``, or ``num_blocks``
+for Eq. l_j; ``S`` divides ``num_blocks``) returns ``G [num_blocks, B, Nv, D]``, block ``j`` fed by tap
+``j S // num_blocks``.
+Keys: ``proj.*`` (shared, or one tap) or ``projs.{j}.*`` (one ``Proj_j`` per tap).
 """
 
 from __future__ import annotations
@@ -48,8 +50,11 @@ class Bridge(nn.Module):
     def __init__(self, cfg: BridgeConfig, num_blocks: int):
         super().__init__()
         self.cfg = cfg = cfg.validate()
+        num_taps = num_blocks if cfg.taps is None else len(cfg.taps)
+        if num_blocks % num_taps:
+            raise ValueError(f"bridge: {num_taps} taps must divide the {num_blocks} action blocks")
         self.num_blocks = num_blocks
-        self.num_sources = 1 if cfg.mode == "single" else num_blocks
+        self.num_sources = num_taps
         if cfg.shared or self.num_sources == 1:
             self.proj = Proj(cfg)
         else:
@@ -63,4 +68,4 @@ class Bridge(nn.Module):
             g = self.proj(hidden.reshape(s * b, n, d)).reshape(s, b, n, d)
         else:
             g = torch.stack([p(h) for p, h in zip(self.projs, hidden, strict=True)])
-        return g.expand(self.num_blocks, -1, -1, -1) if s == 1 else g
+        return g if s == self.num_blocks else g.repeat_interleave(self.num_blocks // s, dim=0)

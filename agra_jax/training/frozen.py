@@ -25,6 +25,10 @@ from agra_jax.training.text import load_text_table
 
 log = logging.getLogger("agra_jax.train")
 
+# The groups a video_only (stage-1) checkpoint trained and passes on; its bridge and action DiT stay at their random
+# init, so a joint run seeded from it (any variant: any bridge layout) starts its head from its own train.seed.
+STAGE1_GROUPS = ("video_dit", "agra_projector")
+
 # Fields that do not change the parameter tree (compute choices): ignored when matching configs.
 _COMPUTE_FIELDS = {"dtype", "param_dtype", "remat", "attention_impl", "qk_norm_eps"}
 
@@ -119,7 +123,8 @@ def _replace_group(state, group: str, new: Any, source: str):
 
 def load_initial_params(task, state):
     """Fill ``state.params`` from ``init.checkpoint`` (an earlier stage's step dir) and ``init.video_dit``
-    (public base weights): the checkpoint wins for every group it holds, so a stage-3 run that keeps the
+    (public base weights): the checkpoint wins for every group it holds (a ``video_only`` checkpoint: only the
+    video DiT and, when stage 1 trained AGRA, its projector), so a stage-3 run that keeps the
     stage-1 command line (``init.video_dit`` set) continues from the stage-2 video DiT, not the base weights;
     the base weights are then not read at all (a full 2B Cosmos read at real scale)."""
     config = task.config
@@ -127,8 +132,10 @@ def load_initial_params(task, state):
     if config.init.checkpoint:
         from agra_jax.training.checkpoints import restore_params
 
-        params, _, _ = restore_params(config.init.checkpoint)
+        params, saved, _ = restore_params(config.init.checkpoint)
         from_checkpoint = {group: params[group] for group in state.params if group in params}
+        if saved.get("train", {}).get("stage") == "video_only":  # its head is an untrained init: this run's own
+            from_checkpoint = {g: v for g, v in from_checkpoint.items() if g in STAGE1_GROUPS}
     if config.init.video_dit and "video_dit" in from_checkpoint:
         log.info("init.video_dit=%s not read: init.checkpoint holds the video DiT", config.init.video_dit)
     elif config.init.video_dit:

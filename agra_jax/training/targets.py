@@ -13,6 +13,8 @@ from agra_jax.models.video_dit_config import ConfigError
 from agra_jax.training import flops as flops_lib
 
 KINDS = ("dinov2", "siglip", "segmentation")
+# ``target.size=""``: the model the paper names for the kind (DINOv2 ViT-L/14; SigLIP so400m, 1152 wide)
+DEFAULT_SIZE = {"dinov2": "l", "siglip": "siglip-so400m-patch14-384"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -24,7 +26,7 @@ class TargetSpec:
 
     @staticmethod
     def from_config(target_cfg, wam_cfg) -> TargetSpec:
-        kind = target_cfg.kind
+        kind = target_cfg.kind or wam_cfg.target_encoder  # "": the variant's target encoder
         if kind not in KINDS:
             raise ConfigError(f"target.kind={kind!r} unknown; choose one of {KINDS}")
         weight = float(target_cfg.get("instructed_weight", 0.0))
@@ -38,10 +40,11 @@ class TargetSpec:
                     f" classes{' + the instructed object and box' if weight else ''}); got {wam_cfg.target_dim}"
                 )
             return TargetSpec(kind, wam_cfg.target_dim, instructed_weight=weight)
+        size = target_cfg.size or DEFAULT_SIZE[kind]
         side = int(target_cfg.image_size)
         common = dict(image_size=(side, side), dtype=target_cfg.dtype, param_dtype=target_cfg.dtype)
         if kind == "dinov2":
-            if target_cfg.size == "tiny":  # CPU demo/test size, random init
+            if size == "tiny":  # CPU demo/test size, random init
                 d = wam_cfg.target_dim
                 enc = dinov2_config(
                     "s",
@@ -56,12 +59,12 @@ class TargetSpec:
                     **common,
                 )
             else:
-                enc = dinov2_config(target_cfg.size, target_cfg.registers, target_cfg.source, **common)
+                enc = dinov2_config(size, target_cfg.registers, target_cfg.source, **common)
         else:
-            enc = siglip_config(target_cfg.size, **common)
+            enc = siglip_config(size, **common)
         if enc.hidden_size != wam_cfg.target_dim:
             raise ConfigError(
-                f"target encoder width {enc.hidden_size} (target.kind={kind}, target.size={target_cfg.size}) != "
+                f"target encoder width {enc.hidden_size} (target.kind={kind}, target.size={size}) != "
                 f"the AGRA projector output (WAMConfig.target_dim={wam_cfg.target_dim}); pick matching variants"
             )
         return TargetSpec(kind, enc.hidden_size, enc)

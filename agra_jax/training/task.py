@@ -37,7 +37,7 @@ def _sub(value: str, workdir: str) -> str:
 def wam_config_from(config) -> WAMConfig:
     """The WAMConfig of ``config.model`` (variant + the exposed overrides)."""
     m = config.model
-    base = variant(m.variant, m.preset)
+    base = sweep_fields(config, variant(m.variant, m.preset))
     video = base.video.replace(
         dtype=m.video_dtype,
         remat=m.video_remat,
@@ -70,6 +70,41 @@ def wam_config_from(config) -> WAMConfig:
             f"model.variant={m.variant!r} aligns to {base.target_encoder!r} but target.kind={config.target.kind!r}"
         )
     return base.replace(**overrides)
+
+
+def sweep_fields(config, base: WAMConfig) -> WAMConfig:
+    """The variant ``base`` with the sweep fields of ``config`` laid over it: ``model.agra_layers``,
+    ``model.bridge_taps``, ``model.bridge_shared`` (``None``: the variant's; layer indices of the configured
+    video DiT), and the stage-1 rule: ``train.stage='video_only'`` trains ``L_vid`` alone (no AGRA, no projector)
+    unless ``train.video_only_agra``. Errors name the field."""
+    m, t = config.model, config.train
+    fields = {
+        "model.agra_layers": m.get("agra_layers"),
+        "model.bridge_taps": m.get("bridge_taps"),
+        "model.bridge_shared": m.get("bridge_shared"),
+    }
+    if fields["model.agra_layers"] is not None and not base.agra:
+        raise ConfigError(f"model.agra_layers={fields['model.agra_layers']}: model.variant={m.variant!r} has no AGRA")
+    video_only_agra = bool(t.get("video_only_agra", False))
+    if video_only_agra and t.stage != "video_only":
+        raise ConfigError(f"train.video_only_agra=True applies to train.stage='video_only', not {t.stage!r}")
+    if video_only_agra and not base.agra:
+        raise ConfigError(f"train.video_only_agra=True: model.variant={m.variant!r} has no AGRA")
+    for field, value in fields.items():
+        if value is None:
+            continue
+        try:
+            if field == "model.agra_layers":
+                base = base.replace(agra_layers=tuple(int(x) for x in value))
+            elif field == "model.bridge_taps":
+                base = base.replace(bridge=base.bridge.replace(taps=tuple(int(x) for x in value)))
+            else:
+                base = base.replace(bridge=base.bridge.replace(shared=bool(value)))
+        except ConfigError as e:
+            raise ConfigError(f"{field}={value}: {e}") from e
+    if t.stage == "video_only" and not video_only_agra:
+        base = base.replace(agra=False)
+    return base
 
 
 class WAMTask:

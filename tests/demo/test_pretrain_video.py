@@ -116,6 +116,7 @@ def test_pretrain_command_sets_demo_config_fields():
     # the text-grounding term: AGRA at the paper's layer 8 on the instruction-dependent segmentation target
     assert command[3].endswith(":variant=agra_l8") and float(flags["target.instructed_weight"]) > 0
     assert flags["target.kind"] == "segmentation" and float(flags["model.lambda_agra"]) > 0
+    assert flags["train.video_only_agra"] == "True"  # stage 1 trains L_vid alone unless switched
     plain = train_command("configs/demo.py", "/tmp/w", steps=3, episodes=2, data_seed=7, seed=0, grounding=0.0)
     assert plain[3].endswith(":variant=wam") and not any("instructed_weight" in a for a in plain)
     for key, _ in overrides:

@@ -127,7 +127,7 @@ def test_bridge_l8_feeds_one_tap_to_every_block():
     assert g.shape == (cfg.action.num_blocks, B, 15, cfg.bridge.width)
     assert all(bool(jnp.array_equal(g[0], g[j])) for j in range(1, cfg.action.num_blocks))
     assert params["proj"]["norm"]["scale"].shape == (cfg.bridge.width,)  # one Proj, not one per block
-    with pytest.raises(ValueError, match="single mode"):
+    with pytest.raises(ValueError, match="1 taps"):
         bridge.apply({"params": params}, jnp.concatenate([x, x]))
 
 
@@ -140,7 +140,7 @@ def test_config_errors_name_the_field():
     with pytest.raises(ConfigError, match="WAMConfig.agra"):
         tiny.replace(freeze_backbone=True)
     with pytest.raises(ConfigError, match=r"bridge\.taps"):
-        tiny.replace(bridge=tiny.bridge.replace(taps=(0, 1)))
+        tiny.replace(bridge=tiny.bridge.replace(taps=(0, 1, 2)))  # 3 taps cannot feed 4 blocks
     with pytest.raises(ConfigError, match="head_pass"):
         tiny.replace(head_pass="both")
     with pytest.raises(ConfigError, match="unknown"):

@@ -82,9 +82,11 @@ def test_earlier_stage_checkpoint_wins_over_the_base_video_weights(tmp_path, mon
 
 
 def test_video_only_stage_never_runs_the_frozen_head(tmp_path):
-    """``video_only``: the loss is the video flow loss (+ AGRA when on, its projector learning with the video
-    DiT); the frozen random head is not run, so it cannot steer the video DiT."""
+    """``video_only`` with ``train.video_only_agra`` (the toy world's grounding pretraining): the loss is the video
+    flow loss + AGRA, its projector learning with the video DiT; the frozen random head is not run, so it cannot
+    steer the video DiT. (Without the switch stage 1 is L_vid alone: ``tests/training/test_stage_losses.py``.)"""
     cfg = demo_config(stage="video_only")
+    cfg.train.video_only_agra = True
     task = build_demo_task(cfg, str(tmp_path))
     assert task.loss_cfg.lambda_action == 0 and task.cfg.lambda_action > 0  # the checkpoint layout is unchanged
     agra_layer = task.cfg.agra_layers[0]
@@ -101,5 +103,5 @@ def test_video_only_stage_never_runs_the_frozen_head(tmp_path):
     other_head = {k: jax.tree_util.tree_map(lambda x: x + 1.0, params[k]) for k in ("bridge", "action_dit")}
     assert float(loss_fn({**params, **other_head}, frozen, batch, rng)[0]) == float(loss)
 
-    cfg.model.variant = "wam"
-    assert build_demo_task(cfg, str(tmp_path)).loss_cfg.pass_taps() == {"video": ()}  # no AGRA: one pass
+    cfg.train.video_only_agra = False  # the paper's stage 1: L_vid alone, one pass
+    assert build_demo_task(cfg, str(tmp_path)).loss_cfg.pass_taps() == {"video": ()}
