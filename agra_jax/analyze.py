@@ -5,6 +5,7 @@ report and pictures into ``--out``, reproducible from ``--seed``.
     python -m agra_jax.analyze intervene --checkpoint=WORKDIR --out=DIR [--kinds=mean,zero,shuffle,swap]
     python -m agra_jax.analyze pca       --checkpoint=WORKDIR --out=DIR [--layer=L]
     python -m agra_jax.analyze future    --checkpoint=WORKDIR --out=DIR [--steps=8]
+    python -m agra_jax.analyze text-attention --checkpoint=WORKDIR --out=DIR [--data=DATASET]
 
 ``--checkpoint``: a step directory or a workdir (latest step). ``--data``: a LeRobot dataset; default the
 first training source of the checkpoint (the toy world for the demo). ``--masks``: user interaction masks
@@ -18,7 +19,7 @@ import logging
 import os
 import sys
 
-COMMANDS = ("attention", "intervene", "pca", "future")
+COMMANDS = ("attention", "intervene", "pca", "future", "text-attention")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -42,7 +43,7 @@ def parser() -> argparse.ArgumentParser:
 def analyze(args: argparse.Namespace, passes=None) -> dict:
     """Run one command; ``passes`` (a :class:`agra_jax.diagnostics.forward.Passes` over the policy of
     ``args.checkpoint``) may be reused across commands, with its compiled functions."""
-    from agra_jax.diagnostics import attention, future, intervene, pca
+    from agra_jax.diagnostics import attention, future, intervene, pca, text_attention
     from agra_jax.diagnostics.data import load_samples
     from agra_jax.diagnostics.forward import Passes
     from agra_jax.diagnostics.render import write_json
@@ -61,6 +62,8 @@ def analyze(args: argparse.Namespace, passes=None) -> dict:
         )
     elif args.command == "pca":
         report = pca.run(passes, samples, args.out, seed=args.seed, layer=args.layer)
+    elif args.command == "text-attention":
+        report = text_attention.run(passes, samples, args.out, seed=args.seed, mask_threshold=args.mask_threshold)
     else:
         report = future.run(passes, samples, args.out, seed=args.seed, steps=args.steps, shift=args.shift)
     report["checkpoint"] = step_dir

@@ -5,7 +5,8 @@ the clip ``t + stride j`` (``j < num_frames``, clamped at the episode end, as in
 and instruction at ``t``. ``masks [T', H, W]`` are the interaction masks of the first pixel frame of each
 latent frame, at the model's image size, from
 
-* the toy world's ground truth (``toyworld/masks/episode_*.npz``, key ``interaction``), or
+* the toy world's ground truth (``toyworld/masks/episode_*.npz``, key ``interaction``; there also the instructed
+  object's and box's masks from the instance map and the episode's scene, ``Sample.object_masks``), or
 * user mask files in a directory: ``episode_{ep:06d}.npz`` (key ``mask`` or ``interaction``; ``[T, H, W]``
   per episode frame or one ``[H, W]`` mask), ``episode_{ep:06d}_frame_{t:06d}.png`` or ``episode_{ep:06d}.png``
   (nonzero pixels are the mask; a PNG applies to every latent frame of the window).
@@ -37,6 +38,10 @@ class Sample:
     frame_index: int
     masks: np.ndarray | None  # bool [T', H, W]
     class_maps: np.ndarray | None  # uint8 [T', H, W] (toy world only)
+    # toy world only: bool [T', H, W] masks of the instructed object and box, and the instruction's words that
+    # name them (``{"instructed_object": (color, shape), "instructed_box": (color, "box")}``)
+    object_masks: dict[str, np.ndarray] | None = None
+    object_words: dict[str, tuple[str, ...]] | None = None
 
     def observation(self) -> dict:
         """The policy observation of this sample (batch of one)."""
@@ -117,13 +122,15 @@ def load_samples(
     policy, step_dir: str, *, data: str | None = None, num: int = 4, seed: int = 0, masks: str | None = None
 ) -> list[Sample]:
     """``num`` seeded window starts of the dataset (distinct episodes first), with masks when available."""
-    from agra_jax.toyworld.lerobot_writer import read_ground_truth
+    from agra_jax.toyworld.lerobot_writer import read_ground_truth, read_scenes
+    from agra_jax.toyworld.world import INSTANCE_CONTAINER0, INSTANCE_OBJECT0
 
     cfg, emb = source_config(policy, step_dir, data)
     source = open_source(cfg)
     d = policy.config.data
     size = tuple(policy.image_size)
     toy = is_toyworld(cfg.path)
+    scenes = read_scenes(cfg.path) if toy and not masks else {}
     offsets = np.arange(d.num_frames) * d.frame_stride
     latent_offsets = latent_frame_indices(d.num_frames) * d.frame_stride
     rng = np.random.default_rng(seed)
@@ -139,7 +146,7 @@ def load_samples(
         clip = resize(source.frames(pos, uniq), size, d.get("resize_mode", "stretch"))[inverse]
         ep = source.episode_index(pos)
         lat_idx = np.minimum(t + latent_offsets, n - 1)
-        mask = classes = None
+        mask = classes = objects = words = None
         if masks:
             mask = _user_masks(masks, ep, lat_idx, size)
         elif toy:
@@ -150,6 +157,14 @@ def load_samples(
                 classes = classes[:, nearest_resize_indices(classes.shape[1], size[0])][
                     :, :, nearest_resize_indices(classes.shape[2], size[1])
                 ]
+            scene = scenes[int(ep)]
+            obj, box = scene.objects[scene.target_object], scene.containers[scene.target_container]
+            instances = gt["instance_map"][lat_idx]
+            objects = {
+                "instructed_object": _resize_mask(instances == INSTANCE_OBJECT0 + scene.target_object, size),
+                "instructed_box": _resize_mask(instances == INSTANCE_CONTAINER0 + scene.target_container, size),
+            }
+            words = {"instructed_object": (obj.color, obj.shape), "instructed_box": (box.color, "box")}
         out.append(
             Sample(
                 image=np.ascontiguousarray(clip[0]),
@@ -161,6 +176,8 @@ def load_samples(
                 frame_index=t,
                 masks=None if mask is None else np.ascontiguousarray(mask),
                 class_maps=classes,
+                object_masks=objects,
+                object_words=words,
             )
         )
     return out

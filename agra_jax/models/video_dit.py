@@ -17,6 +17,11 @@ Public forward::
   they are collected inside the ``nn.scan`` over layers, not by a Python loop.
 
 Returns the velocity ``[B, T, H, W, out_channels]`` (fp32) predicting ``noise - x0``.
+
+Diagnostics: applied with ``mutable=["intermediates"]``, every block's text cross-attention probabilities
+averaged over heads come back as ``intermediates["blocks"]["block"]["attn2"]["text_attention"] =
+([num_layers, B, T/pt H/ph W/pw, L],)`` (video tokens in row-major ``(t, i, j)`` order; each row sums to 1 over
+the ``L`` text tokens); without it nothing extra is computed.
 """
 
 from __future__ import annotations
@@ -79,6 +84,9 @@ class Attention(nn.Module):
         k = RMSNorm(cfg.qk_norm_eps, "head_dim", dtype=F32, name="norm_k")(k)
         if rope is not None:
             q, k = apply_rope(q, *rope), apply_rope(k, *rope)
+        if context is not None and self.is_mutable_collection("intermediates"):  # diagnostics: text attention
+            logits = jnp.einsum("bqhd,bkhd->bhqk", q.astype(F32), k.astype(F32)) / np.sqrt(cfg.head_dim)
+            self.sow("intermediates", "text_attention", jax.nn.softmax(logits, axis=-1).mean(axis=1))
         out = attention(q.astype(dtype), k.astype(dtype), v.astype(dtype), implementation=cfg.attention_impl)
         out = out.reshape(b, -1, cfg.hidden_size)
         return dense(cfg.hidden_size, "to_out", ("heads", "embed"), dtype=dtype)(out)
@@ -232,7 +240,7 @@ class VideoDiT(nn.Module):
         x = nn.with_logical_constraint(x.astype(dtype), ("activation_batch", "activation_length", "activation_embed"))
         scan = nn.scan(
             _ScannedBlock,
-            variable_axes={"params": 0},
+            variable_axes={"params": 0, "intermediates": 0},
             split_rngs={"params": True},
             in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast),
             length=cfg.num_layers,
