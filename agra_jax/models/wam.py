@@ -200,12 +200,13 @@ def compute_loss(
     def pass_rows(x: jax.Array, slot: int) -> jax.Array:
         return x.reshape((b, n, *x.shape[1:]))[:, slot]
 
-    velocity, tapped = video.apply(
+    out = video.apply(
         {"params": vparams},
         *(interleave([inputs[name][i] for name in names]) for i in range(3)),
         condition_mask=jnp.repeat(cond, n, axis=0),
         taps=all_taps,
     )
+    velocity, tapped = out if all_taps else (out, {})  # no taps (stage 1 without AGRA): the velocity alone
     for slot, name in enumerate(names):
         hidden[name] = {layer: pass_rows(tapped[layer], slot) for layer in taps[name]}
     if "video" in taps:

@@ -36,8 +36,9 @@ def test_text_attention_command_schema(passes, demo_checkpoint, tmp_path):
 
     png = np.asarray(Image.open(rep["png"]))
     assert png.ndim == 3 and png.std() > 0
-    for s, entry in zip(load_samples(passes.policy, resolve_checkpoint(demo_checkpoint), num=3, seed=2),
-                        rep["samples"], strict=True):  # fmt: skip
+    for s, entry in zip(
+        load_samples(passes.policy, resolve_checkpoint(demo_checkpoint), num=3, seed=2), rep["samples"], strict=True
+    ):
         words = s.instruction.split()  # "put the red ball in the blue box"
         assert entry["tokens"][: len(words)] == words and set(entry["tokens"][len(words) :]) == {"<pad>"}
         assert entry["roles"][2:4] == ["instructed_object"] * 2 and entry["roles"][6:8] == ["instructed_box"] * 2

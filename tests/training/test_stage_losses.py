@@ -48,7 +48,7 @@ def _abstract(tree):
 def test_loss_terms_per_stage_and_variant(workdir, stage, name, agra, terms):
     task = _task(workdir, stage, name, agra)
     params = jax.eval_shape(task.init_params, jax.random.PRNGKey(0))
-    batch = next(task.data_iterator(2, 0, 1))
+    batch = next(task.data_iterator(3, 0, 1))  # 3: not the 2 passes (an unpacked [2, ...] array would pass)
     frozen = _abstract(task.init_frozen())
     _, metrics = jax.eval_shape(task.loss_fn, _abstract(params), frozen, batch, jax.random.PRNGKey(1))
     assert set(metrics) == terms | {"loss"}
