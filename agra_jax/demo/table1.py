@@ -28,6 +28,7 @@ import functools
 import importlib.util
 import json
 import logging
+import math
 import os
 import sys
 import time
@@ -168,7 +169,7 @@ def run_overrides(p: Protocol, stage: str, seed: int, stage1: str | None) -> dic
         "train.seed": seed,
         "train.checkpoint_every": every,
         "train.keep_last": 10,  # every CKA point stays until measured, through interruptions
-        "train.log_every": min(20, steps),
+        "train.log_every": math.gcd(20, *((steps,) if stage == "video_only" else p.cka_points)),  # logs each slice end
         "train.fast_compile": p.fast_compile,
         "toyworld.episodes": p.train_episodes,
         "toyworld.data_seed": 0,
@@ -255,8 +256,12 @@ def train_slice(config_path: str, workdir: str, variant: str, run: str, override
 
 
 def _logged(run_dir: str, step: int) -> dict:
-    """The last record of ``metrics.jsonl`` up to ``step``."""
-    with open(os.path.join(run_dir, "metrics.jsonl")) as fh:
+    """The last record of ``metrics.jsonl`` up to ``step`` (``{}`` when none was logged: a run of this protocol logs
+    at every slice end, one resumed from an older protocol version may not have)."""
+    path = os.path.join(run_dir, "metrics.jsonl")
+    if not os.path.exists(path):
+        return {}
+    with open(path) as fh:
         records = [json.loads(line) for line in fh if line.strip()]
     records = [r for r in records if r.get("step", 0) <= step]
     return records[-1] if records else {}
