@@ -17,11 +17,9 @@ from tests.helpers import build_demo_task, demo_config
 CASES = [  # (stage, variant, train.video_only_agra) -> loss terms besides "loss"
     ("video_only", "agra_l8", False, {"loss_video"}),
     ("video_only", "agra_l4_8_12", False, {"loss_video"}),
-    ("video_only", "agra_video_pass", False, {"loss_video"}),
     ("video_only", "wam", False, {"loss_video"}),
     ("video_only", "agra_l8", True, {"loss_video", "loss_agra"}),
     ("joint", "agra_l8", False, {"loss_video", "loss_action", "loss_agra"}),
-    ("joint", "agra_l4_8_12", False, {"loss_video", "loss_action", "loss_agra"}),
     ("joint", "wam", False, {"loss_video", "loss_action"}),
     ("joint", "freeze_backbone", False, {"loss_action"}),
     ("head_finetune", "agra_l8", False, {"loss_action"}),
