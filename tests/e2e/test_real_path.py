@@ -228,8 +228,9 @@ def test_serve_answers_a_known_instruction(trained):
     JAX policy's actions for the request's seed, and refuses an instruction missing from the text cache."""
     import socket
 
-    import agra_jax
     from agra_jax.serve_client import PolicyClient, PolicyServerError
+
+    import agra_jax
 
     workdir = trained["torch"]["head_finetune"]
     with socket.socket() as s:
