@@ -18,6 +18,7 @@ from absl import app, flags
 from ml_collections import config_flags
 
 from agra_jax.demo.recipe import evaluate_demo, prepare_toyworld_data
+from agra_jax.training import multihost
 
 _CONFIG = config_flags.DEFINE_config_file(
     "config", None, "Training config file (configs/*.py[:args]).", lock_config=True
@@ -29,6 +30,8 @@ _PROCESS_ID = flags.DEFINE_integer("process_id", None, "This process's index.")
 
 
 def main(argv: list[str]) -> None:
+    """Train; then every process leaves the distributed runtime together, and process 0 alone evaluates the
+    demo (a local restore). Any failure of a multi-process run exits at once (``multihost.fail_fast``)."""
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     if _WORKDIR.value is None:
@@ -39,8 +42,6 @@ def main(argv: list[str]) -> None:
         absl_logging.set_verbosity(absl_logging.WARNING)
         logging.getLogger().setLevel(logging.WARNING)  # libraries on the std logger (orbax) inherit the root's
         logging.getLogger("agra_jax").setLevel(logging.INFO)
-    from agra_jax.training import multihost
-
     multihost.initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)
     import jax
 
@@ -63,15 +64,22 @@ def main(argv: list[str]) -> None:
         with open(os.path.join(workdir, "config.json"), "w") as fh:
             fh.write(resolved)
     last = train(config, workdir, task)
+    multihost.leave()  # after the last collective; what follows uses no multi-process primitive
     if jax.process_index() == 0:
         print(json.dumps({k: v for k, v in last.items() if v is not None}, indent=None))
-        if toyworld:
+        if toyworld and last["final_step"] < config.train.num_steps:
+            logging.getLogger("agra_jax").warning(
+                "stopped at step %d of %d: evaluation skipped; rerun the same command to resume",
+                last["final_step"],
+                config.train.num_steps,
+            )
+        elif toyworld:
             evaluate_demo(config, workdir)
 
 
 def run() -> None:
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s: %(message)s")
-    app.run(main)
+    app.run(multihost.fail_fast(main))
 
 
 if __name__ == "__main__":

@@ -29,6 +29,8 @@ import jax
 import orbax.checkpoint as ocp
 from orbax.checkpoint import type_handlers
 
+from agra_jax.training.multihost import any_process_flagged, iterator_state_from_other_count
+
 REPLICA_PARALLEL_MIN_SLICE_BYTES = 1 << 20
 # The ``stats`` item's format: the policy assets (vocabulary, shapes, per-embodiment normalisation).
 ASSETS_FORMAT = "agra_jax.policy_assets/1"
@@ -105,9 +107,17 @@ class Checkpointer:
         if step is None:
             raise FileNotFoundError(f"no complete checkpoint in {self.directory}")
         items = {"state": ocp.args.StandardRestore(abstract_state), "config": ocp.args.JsonRestore()}
+        moved = None  # the iterator state of a checkpoint written by another process count
         if data_iterator is not None and self._has_item(step, "data"):
-            items["data"] = grain.checkpoint.CheckpointRestore(data_iterator)
+            data_dir = os.path.join(self.directory, str(step), "data")
+            moved = iterator_state_from_other_count(data_dir, jax.process_index(), jax.process_count())
+            if moved is None:
+                items["data"] = grain.checkpoint.CheckpointRestore(data_iterator)
         restored = self.manager.restore(step, args=ocp.args.Composite(**items))
+        if moved is not None:  # as grain's handler does: dict state for its iterators, bytes for wrappers
+            native = isinstance(data_iterator, grain.DatasetIterator)
+            data_iterator.set_state(json.loads(moved) if native else moved.encode())
+            data_iterator.start_prefetch()
         return restored["state"], dict(restored["config"])
 
     def _has_item(self, step: int, name: str) -> bool:
@@ -126,16 +136,21 @@ def restore_params(checkpoint_dir: str, abstract_params: Any | None = None) -> t
 
     Works for checkpoints written by sharded multi-device or multi-process runs: without
     ``abstract_params`` the arrays come back as host-local numpy-backed arrays on one device.
+    Local by design: no barrier or collective with other processes (orbax's active processes are this one),
+    so one process of a multi-process job may call it alone (evaluation after training).
     """
     checkpoint_dir = os.path.abspath(checkpoint_dir)
     if not os.path.isdir(os.path.join(checkpoint_dir, "params")):
         raise FileNotFoundError(f"{checkpoint_dir} is not a checkpoint step directory (no 'params' item)")
-    checkpointer = ocp.StandardCheckpointer()
+    this_process = ocp.options.MultiprocessingOptions(
+        primary_host=jax.process_index(), active_processes={jax.process_index()}
+    )
+    checkpointer = ocp.StandardCheckpointer(multiprocessing_options=this_process)
     if abstract_params is None:
         meta = checkpointer.metadata(os.path.join(checkpoint_dir, "params"))
         tree = getattr(meta, "item_metadata", meta)
         tree = getattr(tree, "tree", tree)
-        device = jax.devices("cpu")[0] if jax.devices("cpu") else jax.devices()[0]
+        device = (jax.local_devices(backend="cpu") or jax.local_devices())[0]
         sharding = jax.sharding.SingleDeviceSharding(device)
         abstract_params = jax.tree_util.tree_map(
             lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=sharding), tree
@@ -154,6 +169,7 @@ class PreemptionFlag:
     def __init__(self):
         self._event = threading.Event()
         self.signal_name: str | None = None
+        self._checks = 0
         self._previous = {}
 
     def install(self) -> PreemptionFlag:
@@ -171,10 +187,10 @@ class PreemptionFlag:
             signal.signal(sig, handler)
 
     def is_set(self) -> bool:
-        if jax.process_count() > 1:  # every process must agree to stop at the same step
-            import numpy as np
-            from jax.experimental import multihost_utils
-
-            flags = multihost_utils.process_allgather(np.asarray([self._event.is_set()], np.int32))
-            return bool(np.asarray(flags).any())
-        return self._event.is_set()
+        """Whether any process was signalled, agreed by all (call once per step on every process): a SIGTERM
+        to one process stops every process at the same step; ``signal_name`` then names it and the process."""
+        self._checks += 1
+        agreed = any_process_flagged(self.signal_name if self._event.is_set() else None, self._checks)
+        if agreed is not None and jax.process_count() > 1:
+            self.signal_name = agreed
+        return agreed is not None

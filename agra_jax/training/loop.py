@@ -23,7 +23,7 @@ from agra_jax.compile_cache import FAST_COMPILE
 from agra_jax.training import mesh as mesh_lib
 from agra_jax.training.checkpoints import Checkpointer, PreemptionFlag
 from agra_jax.training.metrics import MetricWriter, Progress, peak_memory_gb, peak_tflops_per_device, throughput
-from agra_jax.training.multihost import barrier
+from agra_jax.training.multihost import StallWatchdog, barrier, step_timeout_s
 from agra_jax.training.optim import make_optimizer, param_labels
 from agra_jax.training.step import init_train_state, make_train_step
 
@@ -170,6 +170,7 @@ def train(config, workdir: str, task) -> dict[str, Any]:
         writer.truncate_after(start)
         progress = Progress(config.train.num_steps, start)
         preempt = PreemptionFlag().install()
+        stall = StallWatchdog(step_timeout_s(), enabled=jax.process_count() > 1)
         cfg_json = json.loads(config.to_json_best_effort())
         last: dict[str, Any] = {}
         step = start
@@ -186,6 +187,7 @@ def train(config, workdir: str, task) -> dict[str, Any]:
                     # peer that is still compiling.
                     jit_step = jit_step.lower(state, frozen, batch).compile()
                     barrier("train step compiled")
+                stall.beat(f"train step {step + 1} (its collectives wait for every process)")
                 state, metrics = jit_step(state, frozen, batch)
                 step += 1
                 # Every step, one step late: reading the previous step's streak does not stall dispatch.
@@ -225,6 +227,7 @@ def train(config, workdir: str, task) -> dict[str, Any]:
                     break
             _check_nonfinite(pending_streak, step, config.train.max_nonfinite)
         finally:
+            stall.stop()
             checkpointer.close()
             writer.close()
             progress.close()
