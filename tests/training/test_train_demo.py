@@ -1,12 +1,11 @@
 """End-to-end training on the toy world: logs, checkpoints, exact resume (in-process and after
-SIGTERM / kill -9 of the CLI), sharded == unsharded, and a 2-process run == a 1-process run."""
+SIGTERM / kill -9 of the CLI) and sharded == unsharded; multi-process runs: test_multihost_runs.py."""
 
 from __future__ import annotations
 
 import json
 import os
 import re
-import shutil
 import signal
 import subprocess
 import sys
@@ -73,7 +72,7 @@ def test_sharded_equals_unsharded(tmp_path, demo_checkpoint):
     np.testing.assert_allclose(list(single.values()), list(sharded.values()), rtol=2e-5)
 
 
-def _cli(workdir, *extra, nproc=None, devices=2):
+def _cli(workdir, *extra, devices=2):
     # 8 fake devices share 2 cores with the other tests: XLA:CPU's default 40 s collective timeout
     # aborted a healthy but starved run (all devices reached the rendezvous, just late).
     timeouts = "--xla_cpu_collective_timeout_seconds=1800 --xla_cpu_collective_call_terminate_timeout_seconds=1800"
@@ -97,11 +96,7 @@ def _cli(workdir, *extra, nproc=None, devices=2):
         f"--config.train.compilation_cache={os.path.abspath(os.environ['AGRA_TEST_XLA_CACHE'])}",
         *extra,
     ]
-    if nproc:
-        env["XLA_FLAGS"] = ""  # launch/local.sh sets the device count and the timeouts
-        cmd = ["bash", "launch/local.sh", str(nproc), "4", *args]
-    else:
-        cmd = [sys.executable, "-m", "agra_jax.train", *args]
+    cmd = [sys.executable, "-m", "agra_jax.train", *args]
     # Output goes to a file: a pipe nobody reads fills up and blocks the child's logging threads.
     log = open(f"{workdir}.log", "a")
     proc = subprocess.Popen(
@@ -109,25 +104,6 @@ def _cli(workdir, *extra, nproc=None, devices=2):
     )
     proc.log_path = log.name
     return proc
-
-
-def _run_restarting_a_stall(workdir, *extra, stall_s: int = 420, attempts: int = 2, **kwargs):
-    """``_cli`` to completion (exit 0). A run still going after ``stall_s`` is killed with its process group and
-    started afresh in an empty workdir, once: XLA:CPU's in-process collectives between fake devices deadlock now
-    and then (device threads waiting in different collectives, no progress; README, Status) where a healthy
-    run of these 2-step tests takes ~2 min. A second stall fails the test."""
-    for _ in range(attempts):
-        shutil.rmtree(workdir, ignore_errors=True)
-        proc = _cli(workdir, *extra, **kwargs)
-        try:
-            code = proc.wait(timeout=stall_s)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-            continue
-        assert code == 0, _tail(proc)
-        return proc
-    pytest.fail(f"{workdir}: stalled {attempts} times ({stall_s} s each)\n{_tail(proc)}")
 
 
 _FAULTHANDLER_FRAME = re.compile(r'^  File ".*", line \d+ in ')
@@ -201,26 +177,3 @@ def test_sigterm_and_kill9_resume_bit_exact(tmp_path):
     proc = _cli(work, steps, devices=1)
     assert proc.wait(timeout=900) == 0, _tail(proc)
     assert _losses(work) == _losses(ref)
-
-
-@pytest.mark.slow
-@pytest.mark.usefixtures("one_cli_test_at_a_time")
-def test_two_processes_equal_one_process(tmp_path):
-    """2 processes x 4 fake devices (gloo) == 1 process x 8 devices. The processes meet at a
-    coordination-service barrier after compiling (``multihost.barrier``), so a peer that compiles
-    slowly on a loaded machine no longer trips gloo's 30 s context set-up timeout."""
-    from agra_jax.training.checkpoints import restore_params
-
-    one, two = str(tmp_path / "one"), str(tmp_path / "two")
-    # The parity-test widths: with the toy preset's width-64 params sharded fsdp=4, XLA:CPU (jax 0.10.2)
-    # deadlocked in-process on 8 fake devices (ranks of one fsdp group entered two different collectives).
-    # (the shipped pretrained video DiT has the toy preset's widths, so the tiny model starts random)
-    tiny = ("--config.model.preset=tiny", "--config.init.video_dit=")
-    steps = ("--config.train.num_steps=2", "--config.mesh.fsdp=4", *tiny)
-    _run_restarting_a_stall(one, *steps, devices=8)
-    _run_restarting_a_stall(two, *steps, nproc=2)
-    a, b = _losses(one), _losses(two)
-    assert a.keys() == b.keys()
-    np.testing.assert_allclose(list(a.values()), list(b.values()), rtol=2e-5)
-    params, _, _ = restore_params(os.path.join(two, "checkpoints", "2"))  # in this one process
-    assert "video_dit" in params
