@@ -1,6 +1,11 @@
 # Kubernetes JobSet: N pods x 8 GPUs, one training process per pod. JAX auto-detects the
 # coordinator from the JobSet environment; we pass it explicitly to be independent of versions.
 # Apply:  kubectl apply -f launch/jobset.yaml   (edit image, replicas, workdir PVC first)
+# Signals: the container's command is python itself, so Kubernetes' SIGTERM (pod deletion, node drain) reaches
+# the training process: the processes agree on one step, checkpoint it and exit 0 within the grace period. A
+# pod that fails fails its Job (backoffLimit 0) and the JobSet restarts every pod; a dead or stuck peer fails
+# the others within AGRA_HEARTBEAT_TIMEOUT_S (JAX's 100 s) or AGRA_STEP_TIMEOUT_S (600 s). A run stopped by
+# SIGTERM exits 0 and is not restarted (failurePolicy restarts failures only): apply the JobSet again to resume.
 apiVersion: jobset.x-k8s.io/v1alpha2
 kind: JobSet
 metadata:

@@ -146,8 +146,8 @@ def barrier(name: str, timeout_s: float = 1800.0) -> None:
         client.wait_at_barrier(name, int(timeout_s * 1000))
     except Exception as err:  # jax.errors.JaxRuntimeError: DEADLINE_EXCEEDED, or a peer set to ERROR
         raise PeerError(
-            f"process {jax.process_index()}: barrier {name!r}: not every one of the {jax.process_count()} processes "
-            f"arrived within {timeout_s:.0f} s ({err})"
+            f"process {jax.process_index()}: barrier {name!r} failed before all {jax.process_count()} processes "
+            f"arrived (timeout {timeout_s:.0f} s): {err}"
         ) from err
 
 

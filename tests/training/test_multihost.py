@@ -170,7 +170,7 @@ def test_two_processes_agree_time_out_by_name_and_stall_out(tmp_path):
     out = (tmp_path / "p0.log").read_text()
     # SIGTERM on process 1 before check 3: every process stops at check 3
     assert "agreed [None, None, 'SIGTERM (process 1)', 'SIGTERM (process 1)']" in out, out
-    assert "barrier 'after agreement'" in out and "within 3 s" in out, out
+    assert "barrier 'after agreement'" in out and "(timeout 3 s)" in out, out
     assert code0 == multihost.EXIT_STALLED, out
     assert "train step 9" in out and "has not completed after" in out, out
     assert elapsed < 60, elapsed

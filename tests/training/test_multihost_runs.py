@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-NUM_STEPS = 4
+NUM_STEPS = 5  # room after a SIGTERM stop at step 2 or 3 for a resumed step before the kill
 # The README's command (launch/local.sh 2 4 ... tiny, fsdp=4) shrunk to a test: fewer episodes, one split.
 ARGS = (
     "--config=configs/demo.py",
@@ -90,6 +90,14 @@ def _session(sid: int) -> list[str]:
     return out
 
 
+def _nothing_left(proc, timeout: float = 10.0) -> None:
+    """No process of the launcher's session outlives it (output pipes may take a moment to drain)."""
+    t0 = time.time()
+    while (left := _session(proc.pid)) and time.time() - t0 < timeout:
+        time.sleep(0.2)
+    assert not left, f"processes left running: {left}"
+
+
 def _training_pid(proc, process_id: int) -> int:
     """The pid of training process ``process_id`` under the launcher."""
     for pid in filter(str.isdigit, os.listdir("/proc")):
@@ -131,19 +139,55 @@ def _finish(proc, timeout: float, what: str) -> int:
         raise AssertionError(f"{what}: still running after {timeout} s\n{_tail(proc)}") from None
 
 
+def _run_to_the_end(workdir: str, log_name: str, nproc: int, stall_s: int = 420) -> subprocess.Popen:
+    """A run to its end (exit 0), started once more from a copy of ``workdir`` if still going after ``stall_s``:
+    XLA:CPU's in-process collectives between fake devices deadlock now and then (docs/known_issues.md) where
+    a healthy run takes ~2 min on the 2-core VM, however loaded. A second stall fails the test."""
+    backup = f"{workdir}.before"
+    if os.path.exists(workdir):
+        shutil.copytree(workdir, backup)
+    for attempt in range(2):
+        proc = _start(workdir, f"{attempt}.{log_name}", nproc)
+        try:
+            code = proc.wait(timeout=stall_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+            shutil.rmtree(workdir)
+            if os.path.exists(backup):
+                shutil.copytree(backup, workdir)
+            continue
+        assert code == 0, _tail(proc)
+        return proc
+    pytest.fail(f"{workdir}: stalled twice ({stall_s} s each)\n{_tail(proc)}")
+
+
+@pytest.fixture
+def one_cli_test_at_a_time(tmp_path_factory):
+    """Never alongside the other multi-process CLI tests, whichever xdist workers run them (the lock file of
+    tests/training/test_train_demo.py)."""
+    import fcntl
+
+    root = tmp_path_factory.getbasetemp()
+    root = root.parent if os.environ.get("PYTEST_XDIST_WORKER") else root  # shared by the workers
+    with open(root / "cli_training.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield
+
+
 def _steps(workdir: str) -> list[int]:
     root = os.path.join(workdir, "checkpoints")
     return sorted(int(s) for s in os.listdir(root) if s.isdigit() and os.path.isdir(os.path.join(root, s, "state")))
 
 
 @pytest.mark.slow
+@pytest.mark.usefixtures("one_cli_test_at_a_time")
 def test_multihost_runs_end_and_resume_exactly(tmp_path):
     ref, work = str(tmp_path / "ref"), str(tmp_path / "run")
 
     # 1. the README's command, evaluation included: every process exits 0
-    proc = _start(ref, "ref.log", 2)
-    assert _finish(proc, 600, "the 2-process demo run") == 0, _tail(proc)
-    assert _session(proc.pid) == [], "processes left running"
+    proc = _run_to_the_end(ref, "ref.log", 2)
+    _nothing_left(proc)
     reference = _losses(ref)
     assert sorted(reference) == list(range(1, NUM_STEPS + 1))
     assert json.load(open(os.path.join(ref, "eval", "eval.json")))["splits"]["id"]["success"] >= 0
@@ -162,7 +206,7 @@ def test_multihost_runs_end_and_resume_exactly(tmp_path):
     said = log.count(f"SIGTERM (process 1): checkpointed step {stopped}, exiting")
     assert said == 2, f"{said} of 2 processes said they stopped at step {stopped}:\n{_tail(proc)}"
     assert "evaluation skipped" in log
-    assert _session(proc.pid) == []
+    _nothing_left(proc)
 
     # 3. the same command; kill -9 of process 1 once it has run a step: process 0 fails fast, naming its step
     proc = _start(work, "kill.log", 2)
@@ -175,7 +219,7 @@ def test_multihost_runs_end_and_resume_exactly(tmp_path):
     assert code != 0
     log = _log(proc)
     assert "process 0 of 2 failed during train step" in log, _tail(proc)
-    assert _session(proc.pid) == [], "processes left running"
+    _nothing_left(proc)
     after_kill = _losses(work)
     for step in range(stopped + 1, max(after_kill) + 1):  # the resumed steps equal the uninterrupted run's
         np.testing.assert_allclose(after_kill[step], reference[step], rtol=1e-6, err_msg=f"step {step}")
@@ -183,8 +227,7 @@ def test_multihost_runs_end_and_resume_exactly(tmp_path):
     assert resume_from < NUM_STEPS, "process 1 was killed after the last step"
 
     # 4. the same command in 1 process x 8 devices: the 2-process checkpoint restores, data position included
-    proc = _start(work, "one.log", 1)
-    assert _finish(proc, 600, "the 1-process resume") == 0, _tail(proc)
+    proc = _run_to_the_end(work, "one.log", 1)
     assert f"resumed from {work}/checkpoints/{resume_from}" in _log(proc)
     resumed = _losses(work)
     assert sorted(resumed) == list(range(1, NUM_STEPS + 1))
@@ -193,6 +236,7 @@ def test_multihost_runs_end_and_resume_exactly(tmp_path):
     print(
         f"SIGTERM to process 1 -> every process exited 0 in {term_s:.1f} s (stopped at step {stopped}); "
         f"kill -9 of process 1 -> process 0 exited {code} after {death_to_exit_s:.1f} s; "
-        f"resumed from checkpoint {resume_from} in 1 process"
+        f"resumed from checkpoint {resume_from} in 1 process; losses: reference {reference}, "
+        f"after the kill (2 processes) {after_kill}, resumed in 1 process {resumed}"
     )
     shutil.rmtree(ref, ignore_errors=True)
