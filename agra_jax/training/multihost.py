@@ -125,17 +125,18 @@ def _client():
     return distributed.global_state.client
 
 
-def barrier(name: str, timeout_s: float = 1800.0) -> None:
+def barrier(name: str, timeout_s: float = 1800.0, *, during: str | None = None) -> None:
     """Block until every process reaches ``name``; a no-op in a single process; :class:`PeerError` after
     ``timeout_s``, naming the barrier.
 
     Uses the coordination service (not a device collective), so one process may spend minutes writing
     data or compiling while the others wait: gloo's first collective gives up after 30 s, which is
-    why the loop meets here after compiling and before the first step runs.
+    why the loop meets here after compiling and before the first step runs. ``during`` (e.g. the step) goes
+    into this process's activity for :func:`fail_fast`'s message.
     """
     if jax.process_count() == 1:
         return
-    set_activity(f"barrier {name!r}")
+    set_activity(f"barrier {name!r}" + (f" in {during}" if during else ""))
     client = _client()
     if client is None:  # initialised by another runtime (e.g. a TPU slice): fall back to a device collective
         from jax.experimental import multihost_utils
@@ -174,7 +175,10 @@ def any_process_flagged(reason: str | None, check: int, timeout_s: float | None 
     prefix = f"agra/flag/{check}/"
     if reason is not None:
         client.key_value_set(f"{prefix}{jax.process_index():06d}", reason)
-    barrier("agra stop agreement", timeout_s)  # the coordination service reuses a barrier id (a new round each time)
+    before = activity()
+    # the coordination service reuses a barrier id (a new round each time): no state piles up per step
+    barrier("agra stop agreement", timeout_s, during=before)
+    set_activity(before)
     entries = sorted(client.key_value_dir_get(prefix))
     if not entries:
         return None
