@@ -14,7 +14,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from agra_jax.data.config import DataConfig, DataConfigError
+from agra_jax.config.errors import ConfigError
+from agra_jax.data.config import DataConfig
 from agra_jax.serve import make_server
 from agra_jax.serving.client import PolicyClient, PolicyServerError, packb, unpackb
 from agra_jax.serving.served_policy import ServedPolicy
@@ -205,5 +206,5 @@ def test_embodiment_ids_are_unique_across_sources():
     src = lambda name, **kw: {"name": name, "format": "lerobot", "path": f"/data/{name}", **kw}  # noqa: E731
     DataConfig.from_any({"sources": [src("a"), src("b")]})  # positions 0 and 1
     for sources in ([src("a"), src("b", embodiment_id=0)], [src("a", embodiment_id=3), src("b", embodiment_id=3)]):
-        with pytest.raises(DataConfigError, match=r"sources\[1\]\.embodiment_id: sources 'a' and 'b' share"):
+        with pytest.raises(ConfigError, match=r"sources\[1\]\.embodiment_id: sources 'a' and 'b' share"):
             DataConfig.from_any({"sources": sources})
