@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -218,7 +219,8 @@ def test_multihost_runs_end_and_resume_exactly(tmp_path):
     death_to_exit_s = time.time() - t0
     assert code != 0
     log = _log(proc)
-    assert "process 0 of 2 failed during train step" in log, _tail(proc)
+    # inside the step's collective (at once) or at its stop-agreement barrier (after the heartbeat timeout)
+    assert re.search(r"process 0 of 2 failed during (barrier '[^']+' in )?train step \d", log), _tail(proc)
     _nothing_left(proc)
     after_kill = _losses(work)
     for step in range(stopped + 1, max(after_kill) + 1):  # the resumed steps equal the uninterrupted run's
