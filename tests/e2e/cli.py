@@ -1,6 +1,6 @@
 """Running ``python -m agra_jax...`` command lines as a user does: a subprocess in the repository, one CPU
-device (a laptop; fake-device collectives stall now and then, docs/known_issues.md), the test session's
-persistent XLA cache, output to a log file whose tail a failure shows."""
+device (a laptop; fake-device collectives stall now and then, docs/known_issues.md), cheap compiles, the test
+session's persistent XLA cache, output to a log file whose tail a failure shows."""
 
 from __future__ import annotations
 
@@ -21,7 +21,12 @@ def xla_cache() -> str:
 def env() -> dict[str, str]:
     out = dict(os.environ)
     out["PYTHONPATH"] = os.pathsep.join(filter(None, (str(REPO), out.get("PYTHONPATH", ""))))
-    out["XLA_FLAGS"] = "--xla_force_host_platform_device_count=1"
+    # one device; LLVM optimisation off for every program (train.fast_compile's options, here also for the policy,
+    # eval, bench and demo tools): these runs check that commands work, not how fast they run
+    out["XLA_FLAGS"] = (
+        "--xla_force_host_platform_device_count=1 --xla_backend_optimization_level=0"
+        " --xla_llvm_disable_expensive_passes=true"
+    )
     out["JAX_PLATFORMS"] = "cpu"
     out["JAX_COMPILATION_CACHE_DIR"] = out["AGRA_JAX_CACHE_DIR"] = xla_cache()  # serve/eval: jax's own; bench: ours
     out["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"

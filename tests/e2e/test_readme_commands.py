@@ -25,12 +25,13 @@ from tests.helpers import REPO, rel_err
 
 
 def readme_commands(text: str) -> list[list[str]]:
-    """The ``python -m agra_jax...`` lines of the ``bash`` blocks (continuations joined, comments cut) as argv."""
+    """The ``python -m agra_jax...`` (and ``tests.e2e.layouts``) lines of the ``bash`` blocks, continuations joined,
+    comments cut, as argv."""
     out = []
     for block in re.findall(r"```bash\n(.*?)```", text, re.S):
         for line in re.sub(r"\\\n\s*", " ", block).splitlines():
             line = line.split("  #")[0].strip()
-            if line.startswith("python -m agra_jax"):
+            if line.startswith(("python -m agra_jax", "python -m tests.e2e")):
                 out.append(shlex.split(line)[1:])
     return out
 
@@ -74,6 +75,7 @@ BOUNDED: dict[str, Bounded] = {
         ("--config.train.num_steps=2", "--config.train.checkpoint_every=2", "--config.train.compilation_cache={cache}"),
         ("WORKDIR/checkpoints/2/params", "WORKDIR/config.json"),
     ),  # fmt: skip
+    "tests.e2e.layouts": Bounded("", (), ("DIR/layouts.json", "DIR/cosmos/config.json", "DIR/qwen/tokenizer.json")),
     "agra_jax.toyworld": Bounded("", ("--episodes=2",), ("DIR/meta/info.json",)),
     "agra_jax.demo.fit_vae": Bounded("", ("--steps=2", "--episodes=2", "--batch=2"), ("DIR/config.json",)),
     "agra_jax.demo.pretrain_video": Bounded(
@@ -100,7 +102,7 @@ BOUNDED: dict[str, Bounded] = {
     "agra_jax.analyze pca": Bounded("toy", ("--samples=1",), ("DIR/pca.json",)),
     "agra_jax.analyze future": Bounded("toy", ("--samples=1", "--steps=1"), ("DIR/future.json",)),
     "agra_jax.serve": Bounded("real"),  # started, asked for actions, stopped (test_serve_command)
-    "agra_jax.bench train": Bounded("", ("--warmup=1", "--iters=1", "--batch-size=2")),
+    "agra_jax.bench train": Bounded("", ("--warmup=1", "--iters=1", "--batch-size=2"), timeout=1200),
     "agra_jax.bench memory real.py": Bounded("", ()),
     "agra_jax.bench infer": Bounded("", ("--batch-sizes=1", "--warmup=1", "--iters=1")),
     "agra_jax.bench data real.py": Bounded("real", (ROBOT_SOURCES, "--config.data.stats_path={stats}", "--iters=2")),

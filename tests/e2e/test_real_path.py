@@ -130,7 +130,10 @@ def _metrics(workdir: str) -> list[dict]:
 
 
 def test_stats_and_text_cache_by_their_command_lines(prepared):
-    """The stats file holds both sources; the text cache holds the mixture's instructions at [L, D] = (64, 48)."""
+    """The stats file holds both sources; the text cache holds the mixture's instructions at the config's [L, D]."""
+    from agra_jax.config.loader import load_config
+
+    text = load_config(CONFIG).text
     with open(prepared["stats"]) as fh:
         stats = json.load(fh)["sources"]
     assert set(stats) == {"robot", "rlds_robot"}
@@ -139,7 +142,8 @@ def test_stats_and_text_cache_by_their_command_lines(prepared):
         instructions = json.load(fh)
     assert KNOWN in instructions and "push the button" in instructions
     table = np.load(os.path.join(prepared["text"], "embeddings.npy"), mmap_mode="r")
-    assert table.shape == (len(instructions), 64, 48) and np.isfinite(table).all() and np.abs(table).max() > 0
+    assert table.shape == (len(instructions), text.max_tokens, text.dim)
+    assert np.isfinite(table).all() and np.abs(table).max() > 0
 
 
 def test_three_stages_from_torch_and_from_to_jax_dirs_agree(trained):
@@ -259,3 +263,30 @@ def test_serve_answers_a_known_instruction(trained):
     expected = jp.sample_actions(obs, action_noise=a_noise, video_noise=v_noise)[0, :, :4]
     assert served.shape == expected.shape == (4, 4)
     np.testing.assert_allclose(served, expected, rtol=1e-5, atol=1e-6)
+
+
+def test_forgotten_inputs_refuse_to_start(prepared, tmp_path):
+    """A training command without ``init.*`` and ``text.path`` stops before building anything, naming each
+    missing field (issue 24 item 4)."""
+    weights = {"cosmos": "", "wan_vae": "", "dinov2": ""}
+    args = _stage_args(prepared, weights, str(tmp_path / "w"), "joint", "")
+    args = [a for a in args if not a.startswith(("--config.init.", "--config.text.path"))]
+    proc = cli.start(args, str(tmp_path / "refused.log"))
+    assert proc.wait(timeout=300) != 0
+    text = cli.tail(proc.log, 200)
+    for field in ("init.video_dit", "init.vae", "init.target", "text.path"):
+        assert field in text, (field, text[-2000:])
+    assert not os.path.exists(tmp_path / "w" / "checkpoints")
+
+
+def test_rerun_with_another_config_fails_before_a_step(trained, prepared, miniature):
+    """Rerunning the ``joint`` stage on its workdir with another loss weight fails listing the change and leaves
+    the run as it was (issue 24 item 5)."""
+    workdir = trained["torch"]["joint"]
+    before = _metrics(workdir)
+    weights = {k: miniature[k] for k in ("cosmos", "wan_vae", "dinov2")}
+    args = _stage_args(prepared, weights, workdir, "joint", trained["torch"]["video_only"])
+    proc = cli.start([*args, "--config.model.lambda_agra=0.5"], f"{workdir}_rerun.log")
+    assert proc.wait(timeout=300) != 0
+    assert "model.lambda_agra: 0.01 -> 0.5" in cli.tail(proc.log, 200)
+    assert _metrics(workdir) == before
