@@ -5,9 +5,14 @@
     memory   [--config=configs/real.py] [--devices=8,32] [--remat=none,save_attn,...] [--no-compile]
              AOT per-device memory of the train step on a mocked topology (fake CPU devices);
              --real-devices: compile for the visible accelerators instead (on a GPU host)
+             beside the analytic budget term by term and the compiled step's largest buffers (--buffers=N)
     infer    [--config=...] [--batch-sizes=1,8]   latency of sample_actions (1 video pass + 4 action steps)
     data     [--config=...] [--num-workers=N] [--consume=SAMPLES_PER_S]   loader rate vs step consumption
     vae      [--config=...]                        VAE encode clips/s
+    check    --out=DIR [--smoke] [--deadline-s=S]  every GPU figure in one process (launch/gpu_check.sh)
+
+train, memory and infer run on synthetic inputs of the config's shapes (``agra_jax.bench.synthetic``): they
+need no dataset and none of grain, tensorflow, PyAV, tensorboardX or torch (``--compare-torch`` needs torch).
 
 Config overrides use the training syntax (``--config.train.batch_size=4``). The persistent
 compilation cache is on (``agra_jax.compile_cache``; ``AGRA_JAX_CACHE_DIR=off`` disables it).
@@ -25,11 +30,12 @@ import subprocess
 import sys
 
 DEFAULT_CONFIG = {"train": "configs/demo.py", "memory": "configs/real.py", "infer": "configs/demo.py"}
+COMMANDS = ("train", "memory", "infer", "data", "vae", "check")
 
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m agra_jax.bench", description=__doc__.split("\n")[0])
-    p.add_argument("what", choices=("train", "memory", "infer", "data", "vae"))
+    p.add_argument("what", choices=COMMANDS)
     p.add_argument("--config", default=None, help="config file[:arg] (default depends on <what>)")
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--iters", type=int, default=5)
@@ -39,12 +45,20 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--torch-threads", type=int, default=None, help="train --compare-torch: torch.set_num_threads")
     p.add_argument("--devices", default="8,32", help="memory: device counts to mock, comma-separated")
     p.add_argument("--remat", default="none,save_attn,dots_no_batch,full", help="memory: video remat policies")
+    p.add_argument("--head-remat", default=None, help="memory: the head's remat policy (default: the config's)")
+    p.add_argument("--buffers", type=int, default=8, help="memory: list this many largest buffers (0: none)")
     p.add_argument("--per-device-batch", type=int, default=8, help="memory: batch per device")
     p.add_argument("--no-compile", action="store_true", help="memory: lower only")
     p.add_argument("--real-devices", action="store_true", help="memory: use the visible accelerators, no mock")
     p.add_argument("--batch-sizes", default="1,8", help="infer: batch sizes")
     p.add_argument("--num-workers", type=int, default=0, help="data: loader workers")
     p.add_argument("--consume", type=float, default=None, help="data: step consumption in samples/s")
+    p.add_argument("--out", default=None, help="check: directory for gpu_check.json / gpu_check.md")
+    p.add_argument("--smoke", action="store_true", help="check: the tiny CPU form (CI)")
+    p.add_argument("--deadline-s", type=float, default=450.0, help="check: overall deadline in seconds from now")
+    p.add_argument("--deadline-at", type=float, default=None, help="check: deadline as a Unix time (wins)")
+    p.add_argument("--min-batch", type=int, default=None, help="check: smallest per-device batch worth a policy")
+    p.add_argument("--max-batch", type=int, default=None, help="check: largest per-device batch tried")
     return p
 
 
@@ -68,6 +82,27 @@ def main(argv: list[str] | None = None) -> int:
     plain, overrides = _split(argv)
     args = _parser().parse_args(plain)
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(name)s: %(message)s")
+    if args.what == "check":
+        if not args.out:
+            _parser().error("check needs --out=DIR")
+        if args.smoke:  # the CPU form: one host device, whatever accelerators or fake devices are configured
+            os.environ["JAX_PLATFORMS"] = "cpu"
+            flags = os.environ.get("XLA_FLAGS", "").split()
+            os.environ["XLA_FLAGS"] = " ".join(f for f in flags if "force_host_platform_device_count" not in f)
+        from agra_jax.compile_cache import enable_compilation_cache
+
+        enable_compilation_cache()
+        from agra_jax.bench.check import run_check
+
+        return run_check(
+            args.out,
+            smoke=args.smoke,
+            deadline_s=args.deadline_s,
+            deadline_at=args.deadline_at,
+            config=args.config or "configs/real.py",
+            min_batch=args.min_batch,
+            max_batch=args.max_batch,
+        )
     if args.what == "memory":
         counts = [int(x) for x in args.devices.split(",") if x]
         if args.real_devices:
@@ -105,11 +140,15 @@ def main(argv: list[str] | None = None) -> int:
     elif args.what == "memory":
         from agra_jax.bench.memory import bench_memory, format_memory
 
+        if args.head_remat:
+            with config.unlocked():
+                config.model.head_remat = args.head_remat
         result = bench_memory(
             config,
             remat=tuple(args.remat.split(",")),
             per_device_batch=args.per_device_batch,
             compile=not args.no_compile,
+            buffers=args.buffers,
         )
         text = format_memory(result)
     elif args.what == "infer":

@@ -2,15 +2,17 @@
 the observation, the bridge and cross-attention K/V once, then ``num_inference_steps`` (4) Euler
 steps of the action DiT.
 
-Two figures per batch size, both AOT-compiled first, warm-up excluded, median of ``iters``:
-``model``: from precomputed observation latents and text rows (what ``sample_actions`` takes);
-``with_vae``: plus the frozen VAE encoding of the one observation frame, as
-``agra_jax.policy.Policy`` runs it (image uint8 -> actions). Random weights (latency does not
-depend on the values); the config's dtypes and attention implementation.
+Two figures per batch size, both AOT-compiled first (``compile_s`` apart), warm-up excluded, median and p90
+of ``iters``: ``model``: from precomputed observation latents and text rows (what ``sample_actions`` takes);
+``with_vae`` (unless ``with_vae=False``): plus the frozen VAE encoding of the one observation frame, as
+``agra_jax.policy.Policy`` runs it (image uint8 -> actions). Zero weights (latency does not depend on the
+values, and the model's random initialisation need not compile); the config's dtypes and attention
+implementation.
 """
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import flax.linen as nn
@@ -19,6 +21,77 @@ import jax.numpy as jnp
 import numpy as np
 
 from agra_jax.bench.common import time_calls
+from agra_jax.bench.synthetic import zero_arrays
+from agra_jax.models import vae as vae_lib
+from agra_jax.models.wam import abstract_params, sample_actions
+from agra_jax.training.loop import compiler_options
+from agra_jax.training.task import wam_config_from
+
+
+class InferBench:
+    """Zero weights and jitted ``sample_actions`` (from latents; with the VAE encode) of ``config``; :meth:`row`
+    compiles and times one batch size. The VAE's weights are made on the first ``with_vae`` row."""
+
+    def __init__(self, config):
+        self.config = config
+        self.cfg = wam_config_from(config)
+        self.vae_cfg = vae_lib.vae_config(config.vae.preset, param_dtype=config.vae.dtype, dtype=config.vae.dtype)
+        h, w = config.data.image_size
+        self.latent = self.vae_cfg.latent_shape((1, config.data.num_frames, h, w, 3))[1:4]
+        self.params = zero_arrays(abstract_params(self.cfg))
+        self.vae_params = None
+        cfg, vae = self.cfg, vae_lib.WanVAE(self.vae_cfg)
+
+        def model_fn(p, obs_latents, text, state, emb, action_noise, video_noise):
+            return sample_actions(
+                cfg, p, obs_latents, text, state, emb, action_noise=action_noise, video_noise=video_noise
+            )
+
+        def policy_fn(p, vp, image, text, state, emb, action_noise, video_noise):
+            pixels = vae_lib.pixels_to_unit(image[:, None])
+            latents = vae_lib.normalize(vae.apply(vp, pixels, method="encode"))
+            return model_fn(p, latents, text, state, emb, action_noise, video_noise)
+
+        self.model_jit, self.policy_jit = jax.jit(model_fn), jax.jit(policy_fn)
+
+    def _inputs(self, b: int, seed: int):
+        v, a, n_cond = self.cfg.video, self.cfg.action, self.cfg.num_condition_frames
+        t, lh, lw = self.latent
+        h, w = self.config.data.image_size
+        text_w = v.text_in_dim if v.use_crossattn_projection else v.text_dim
+        g = np.random.default_rng(seed + b)
+        normal = lambda *shape: jnp.asarray(g.standard_normal(shape), jnp.float32)  # noqa: E731
+        obs = normal(b, n_cond, lh, lw, v.latent_channels)
+        rest = (
+            normal(b, self.config.text.max_tokens, text_w),
+            normal(b, a.max_state_dim),
+            jnp.zeros((b,), jnp.int32),
+            normal(b, a.action_horizon, a.max_action_dim),
+            normal(b, t - n_cond, lh, lw, v.latent_channels),
+        )
+        return obs, jnp.asarray(g.integers(0, 256, (b, h, w, 3), dtype=np.uint8)), rest
+
+    def row(self, b: int, *, with_vae: bool, warmup: int, iters: int, seed: int = 0, compile_options=None) -> dict:
+        """``{"batch_size", "compile_s": {"model"[, "with_vae"]}, "model": timing[, "with_vae": timing],
+        "chunks_per_s"}`` (seconds; ``chunks_per_s`` of the last figure measured)."""
+        obs, image, rest = self._inputs(b, seed)
+        compile_options = compiler_options(self.config) if compile_options is None else compile_options
+        model_args = (self.params, obs, *rest)
+        t0 = time.perf_counter()
+        model_c = self.model_jit.lower(*model_args).compile(compile_options)
+        row: dict[str, Any] = {"batch_size": b, "compile_s": {"model": time.perf_counter() - t0}}
+        row["model"] = time_calls(_runner(model_c, *model_args), warmup=warmup, iters=iters)
+        if with_vae:
+            if self.vae_params is None:
+                init = lambda: nn.meta.unbox(vae_lib.init_vae(self.vae_cfg, jax.random.PRNGKey(0))[1])  # noqa: E731
+                self.vae_params = zero_arrays(jax.eval_shape(init))
+            full_args = (self.params, self.vae_params, image, *rest)
+            t0 = time.perf_counter()
+            full_c = self.policy_jit.lower(*full_args).compile(compile_options)
+            row["compile_s"]["with_vae"] = time.perf_counter() - t0
+            row["with_vae"] = time_calls(_runner(full_c, *full_args), warmup=warmup, iters=iters)
+        row["chunks_per_s"] = b / row["with_vae" if with_vae else "model"]["median_s"]
+        return row
 
 
 def bench_infer(
@@ -29,54 +102,15 @@ def bench_infer(
     iters: int = 10,
     seed: int = 0,
     compile_options: dict | None = None,
+    with_vae: bool = True,
 ) -> list[dict[str, Any]]:
-    """``[{"batch_size", "model": timing, "with_vae": timing, "chunks_per_s"}]`` (timings in seconds).
-
-    ``compile_options`` go to XLA (tests pass fast ones).
-    """
-    from agra_jax.models import vae as vae_lib
-    from agra_jax.models.wam import init_wam, sample_actions
-    from agra_jax.training.task import wam_config_from
-
-    cfg = wam_config_from(config)
-    vae_cfg = vae_lib.vae_config(config.vae.preset, param_dtype=config.vae.dtype, dtype=config.vae.dtype)
-    h, w = config.data.image_size
-    t, lh, lw = vae_cfg.latent_shape((1, config.data.num_frames, h, w, 3))[1:4]
-    _, params = init_wam(cfg, jax.random.PRNGKey(seed))
-    vae = vae_lib.WanVAE(vae_cfg)
-    vae_params = nn.meta.unbox(vae_lib.init_vae(vae_cfg, jax.random.PRNGKey(seed + 1))[1])
-    v, a = cfg.video, cfg.action
-    n_cond = cfg.num_condition_frames
-    text_w = v.text_in_dim if v.use_crossattn_projection else v.text_dim
-
-    def model_fn(p, obs_latents, text, state, emb, action_noise, video_noise):
-        return sample_actions(cfg, p, obs_latents, text, state, emb, action_noise=action_noise, video_noise=video_noise)
-
-    def policy_fn(p, vp, image, text, state, emb, action_noise, video_noise):
-        pixels = vae_lib.pixels_to_unit(image[:, None])
-        latents = vae_lib.normalize(vae.apply(vp, pixels, method="encode"))
-        return model_fn(p, latents, text, state, emb, action_noise, video_noise)
-
-    model_jit, policy_jit = jax.jit(model_fn), jax.jit(policy_fn)
-    rows = []
-    for b in batch_sizes:
-        g = np.random.default_rng(seed + b)
-        obs = jnp.asarray(g.standard_normal((b, n_cond, lh, lw, v.latent_channels)), jnp.float32)
-        text = jnp.asarray(g.standard_normal((b, config.text.max_tokens, text_w)), jnp.float32)
-        state = jnp.asarray(g.standard_normal((b, a.max_state_dim)), jnp.float32)
-        emb = jnp.zeros((b,), jnp.int32)
-        action_noise = jnp.asarray(g.standard_normal((b, a.action_horizon, a.max_action_dim)), jnp.float32)
-        video_noise = jnp.asarray(g.standard_normal((b, t - n_cond, lh, lw, v.latent_channels)), jnp.float32)
-        image = jnp.asarray(g.integers(0, 256, (b, h, w, 3), dtype=np.uint8))
-        inputs = (obs, text, state, emb, action_noise, video_noise)
-        model_args = (params, *inputs)
-        full_args = (params, vae_params, image, *inputs[1:])
-        model_fn_c = model_jit.lower(*model_args).compile(compile_options)
-        full_fn_c = policy_jit.lower(*full_args).compile(compile_options)
-        model = time_calls(_runner(model_fn_c, *model_args), warmup=warmup, iters=iters)
-        full = time_calls(_runner(full_fn_c, *full_args), warmup=warmup, iters=iters)
-        rows.append({"batch_size": b, "model": model, "with_vae": full, "chunks_per_s": b / full["median_s"]})
-    return rows
+    """One :meth:`InferBench.row` per batch size. ``compile_options`` go to XLA (default: the training loop's,
+    fast with ``train.fast_compile``)."""
+    bench = InferBench(config)
+    return [
+        bench.row(b, with_vae=with_vae, warmup=warmup, iters=iters, seed=seed, compile_options=compile_options)
+        for b in batch_sizes
+    ]
 
 
 def _runner(fn, *args):
@@ -86,9 +120,10 @@ def _runner(fn, *args):
 def format_infer(rows: list[dict], config) -> str:
     out = [f"sample_actions ({config.name}, {jax.default_backend()}: {jax.devices()[0].device_kind}), median latency"]
     for r in rows:
-        out.append(
-            f"batch {r['batch_size']}: {r['model']['median_s'] * 1e3:.1f} ms from latents, "
-            f"{r['with_vae']['median_s'] * 1e3:.1f} ms from the image (VAE encode included); "
-            f"{r['chunks_per_s']:.2f} chunks/s"
-        )
+        m = r["model"]
+        text = f"batch {r['batch_size']}: {m['median_s'] * 1e3:.1f} ms (p90 {m['p90_s'] * 1e3:.1f}) from latents"
+        if "with_vae" in r:
+            text += f", {r['with_vae']['median_s'] * 1e3:.1f} ms from the image (VAE encode included)"
+        compile_s = ", ".join(f"{k} {v:.1f} s" for k, v in r["compile_s"].items())
+        out.append(f"{text}; {r['chunks_per_s']:.2f} chunks/s; compile {compile_s}")
     return "\n".join(out)

@@ -93,6 +93,10 @@ class Proj(nn.Module):
         return x
 
 
+def _batch_sharded(x: jax.Array) -> jax.Array:
+    return nn.with_logical_constraint(x, ("activation_batch", "activation_length", "activation_embed"))
+
+
 class Bridge(nn.Module):
     """See the module docstring. ``num_blocks``: action-DiT blocks (length of the output)."""
 
@@ -109,7 +113,12 @@ class Bridge(nn.Module):
                 f"bridge input must be [{want}, B, Nv, width={cfg.width}] ({cfg.mode} mode), got {hidden.shape}"
             )
         if cfg.shared or s == 1:
-            g = Proj(cfg, name="proj")(hidden.reshape(s * b, n, d)).reshape(s, b, n, d)
+            # Fold the sources into the batch sample-major ([B, S] -> B*S): with the batch axis sharded, each
+            # device's rows stay one contiguous block, so the fold keeps the sharding. Source-major ([S, B] ->
+            # S*B) interleaves the shards and XLA replicated the bridge on every device: the real config's step
+            # (fsdp 8, CPU AOT) ran the global batch's bridge per device, temporary memory 1,850 -> 280 GB.
+            x = _batch_sharded(jnp.swapaxes(hidden, 0, 1).reshape(b * s, n, d))
+            g = jnp.swapaxes(Proj(cfg, name="proj")(x).reshape(b, s, n, d), 0, 1)
         else:
             per_tap = nn.vmap(
                 Proj,

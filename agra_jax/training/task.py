@@ -17,7 +17,6 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from agra_jax.data.segmentation import SegmentationIterator, segmentation_targets
 from agra_jax.models import vae as vae_lib
 from agra_jax.models.agra_targets import build_agra_targets, latent_frame_indices
 from agra_jax.models.video_dit_config import ConfigError
@@ -207,6 +206,10 @@ class WAMTask:
         if self.target is not None:
             grid = latents.shape[2] // self.cfg.video.patch_size[1], latents.shape[3] // self.cfg.video.patch_size[2]
             if self.target.kind == "segmentation":
+                # imported here: the toy world's class maps import agra_jax.toyworld (PIL, PyAV), which the
+                # benchmarks of other targets must not need
+                from agra_jax.data.segmentation import segmentation_targets
+
                 inputs["agra_target"] = segmentation_targets(
                     batch["target_classes"], self.target.dim, grid, self.target.instructed_weight
                 )
@@ -232,6 +235,8 @@ class WAMTask:
             seed=self.config.train.seed,
         )
         if self.target is not None and self.target.kind == "segmentation":
+            from agra_jax.data.segmentation import SegmentationIterator  # toy world only (see model_inputs)
+
             frames = latent_frame_indices(self.data_config.num_frames) * self.data_config.frame_stride
             return SegmentationIterator(it, self.data_config, frames, instructed=self.target.instructed_weight > 0)
         return it
