@@ -14,6 +14,8 @@ its estimate, each written to ``DIR/gpu_check.json`` and ``DIR/gpu_check.md`` as
    the largest buffers of the compiled step.
 4. ``infer_b1``, ``infer_b8``: ``sample_actions`` (one sigma = 1 video pass, 4 Euler action steps) from
    latents, median and p90 per chunk, compile time apart; ``infer_vae_b1``: the same with the VAE encode.
+5. ``train_alt`` (not with ``--smoke``): the plan's best candidate with another remat policy, for the choice of
+   the real run's policy, if the time left allows it.
 
 ``--smoke`` runs the same code on ``configs/real.py`` shrunk to CPU size (:data:`SMOKE_OVERRIDES`), fast XLA
 options, batch <= 2, a stand-in memory limit: the CI test that keeps this script working. The first section that
@@ -49,7 +51,7 @@ from agra_jax.bench.synthetic import SMOKE_OVERRIDES
 from agra_jax.bench.train import DoesNotFit, StepSetup, bench_train
 
 SCHEMA = "agra_jax.gpu_check/1"
-SECTIONS = ("env", "attention", "train", "infer_b1", "infer_b8", "infer_vae_b1")
+SECTIONS = ("env", "attention", "train", "infer_b1", "infer_b8", "infer_vae_b1", "train_alt")
 # Remat policy pairs (video DiT, head), fastest first: each recomputes more of the forward pass.
 POLICIES = (("none", "none"), ("dots_no_batch", "dots_no_batch"), ("save_attn", "save_attn"), ("full", "full"))
 PACKAGES = ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "chex", "einops", "numpy", "ml-collections")
@@ -57,7 +59,15 @@ PACKAGES += ("absl-py", "safetensors")
 # The step the planner evaluates budgets on (the state and frozen shapes do not depend on remat or batch).
 PLAN_PROBE = {"video_remat": "full", "head_remat": "full", "per_device_batch": 1}
 # Seconds a section needs at least (cold compiles on one H100; the smoke run divides by 4).
-NEEDS_S = {"env": 5, "attention": 40, "train": 150, "infer_b1": 45, "infer_b8": 45, "infer_vae_b1": 45}
+NEEDS_S = {
+    "env": 5,
+    "attention": 40,
+    "train": 150,
+    "infer_b1": 45,
+    "infer_b8": 45,
+    "infer_vae_b1": 45,
+    "train_alt": 150,
+}
 
 
 class DeadlineExceeded(RuntimeError):
@@ -208,56 +218,61 @@ def plan_train(
     return [chosen] + [r for r in usable if r is not chosen]
 
 
-def _train_config(spec: str, overrides: tuple[str, ...], n_dev: int, plan: dict, attention_impl: str | None):
-    extra = (
-        "--config.mesh.data=1",
-        f"--config.mesh.fsdp={n_dev}",
-        f"--config.train.batch_size={plan['per_device_batch'] * n_dev}",
-        f"--config.model.video_remat={plan['video_remat']}",
-        f"--config.model.head_remat={plan['head_remat']}",
-    )
-    if attention_impl:
-        extra += (f"--config.model.attention_impl={attention_impl}",)
-    return load_config(spec, overrides + extra)
+class TrainRuns:
+    """The train sections' shared state: the planner's probe step (``configs/real.py`` at batch 1 on a mesh over
+    the local devices), the plan (:func:`plan_train`) and what ran. :meth:`run` tries candidates in order until
+    one compiles within the memory limit and runs (see the module docstring)."""
 
+    def __init__(self, check: Check, spec, overrides, limit_gb, *, min_batch, max_batch, attention_impl, **timing):
+        self.check, self.spec, self.overrides, self.limit_gb = check, spec, overrides, limit_gb
+        self.attention_impl, self.timing = attention_impl, timing
+        self.n_dev = jax.local_device_count()
+        self._dir = tempfile.TemporaryDirectory()
+        probe = self.config(PLAN_PROBE)
+        self.setup = StepSetup(probe, self._dir.name, donate=jax.default_backend() != "cpu")
+        self.attention = attention_kind(probe)
+        self.plan = plan_train(
+            self.setup, probe, limit_gb, min_batch=min_batch, max_batch=max_batch, attention=self.attention
+        )
+        self.ran: dict[str, Any] | None = None
+        check.log(f"train: plan {self.plan[0]} (limit {limit_gb:.1f} GB, {self.attention} attention)")
 
-def train_section(
-    check: Check,
-    spec: str,
-    overrides: tuple[str, ...],
-    limit_gb: float,
-    *,
-    min_batch: int,
-    max_batch: int,
-    attention_impl: str | None,
-    warmup: int,
-    iters: int,
-    compile_options: dict | None,
-) -> dict[str, Any]:
-    n_dev = jax.local_device_count()
-    with tempfile.TemporaryDirectory() as workdir:
-        probe = _train_config(spec, overrides, n_dev, PLAN_PROBE, attention_impl)
-        setup = StepSetup(probe, workdir, donate=jax.default_backend() != "cpu")
-        attention = attention_kind(probe)
-        plan = plan_train(setup, probe, limit_gb, min_batch=min_batch, max_batch=max_batch, attention=attention)
-        check.log(f"train: plan {plan[0]} (limit {limit_gb:.1f} GB, {attention} attention)")
+    def config(self, cand: dict):
+        extra = (
+            "--config.mesh.data=1",
+            f"--config.mesh.fsdp={self.n_dev}",
+            f"--config.train.batch_size={cand['per_device_batch'] * self.n_dev}",
+            f"--config.model.video_remat={cand['video_remat']}",
+            f"--config.model.head_remat={cand['head_remat']}",
+        )
+        if self.attention_impl:
+            extra += (f"--config.model.attention_impl={self.attention_impl}",)
+        return load_config(self.spec, self.overrides + extra)
+
+    def alternative(self) -> list[dict]:
+        """The plan's best candidate with a remat policy other than the one that ran (for ``train_alt``)."""
+        if self.ran is None:
+            raise RuntimeError("train_alt needs the train section's result")
+        return [c for c in self.plan if c["video_remat"] != self.ran["video_remat"]][:1]
+
+    def run(self, queue: list[dict]) -> dict[str, Any]:
+        check, limit_gb = self.check, self.limit_gb
         attempts: list[dict[str, Any]] = []
-        queue = list(plan)
+        queue = list(queue)
         while queue:
             cand = queue.pop(0)
             if check.left() < NEEDS_S["train"] / (4 if check.smoke else 2):
                 break
-            cfg = _train_config(spec, overrides, n_dev, cand, attention_impl)
+            cfg = self.config(cand)
             try:
                 result = bench_train(
                     cfg,
-                    workdir=workdir,
-                    warmup=warmup,
-                    iters=iters,
-                    compile_options=compile_options,
+                    workdir=self._dir.name,
+                    compile_options=None,
                     memory_limit_gb=limit_gb,
                     buffers=10,
-                    like=setup,
+                    like=self.setup,
+                    **self.timing,
                 )
             except DoesNotFit as e:
                 attempts.append({**cand, "compiled_peak_gb": e.peak_gb, "outcome": "does not fit"})
@@ -273,24 +288,28 @@ def train_section(
                 queue = [q for q in queue if q["per_device_batch"] >= 1]
                 continue
             budget = memory_budget(
-                setup.task,
+                self.setup.task,
                 cfg,
-                setup.abstract_state,
-                setup.frozen,
+                self.setup.abstract_state,
+                self.setup.frozen,
                 per_device_batch=cand["per_device_batch"],
-                n_devices=n_dev,
-                attention=attention,
+                n_devices=self.n_dev,
+                attention=self.attention,
             )
             attempts.append({**cand, "compiled_peak_gb": result["compiled_memory"]["peak_gb"], "outcome": "ran"})
-            return {
+            self.ran = {
                 **result,
-                "plan": plan,
+                "plan": self.plan,
                 "attempts": attempts,
                 "memory_limit_gb": limit_gb,
                 "attention_impl": cfg.model.attention_impl,
                 "budget": budget,
             }
-    raise RuntimeError(f"no train-step candidate fitted {limit_gb:.1f} GB in time; attempts: {attempts}")
+            return self.ran
+        raise RuntimeError(f"no train-step candidate fitted {limit_gb:.1f} GB in time; attempts: {attempts}")
+
+    def close(self) -> None:
+        self._dir.cleanup()
 
 
 def _refit(cand: dict, peak_gb: float, limit_gb: float, queue: list[dict]) -> list[dict]:
@@ -327,6 +346,7 @@ def run_check(
     min_batch: int | None = None,
     max_batch: int | None = None,
     smoke_memory_gb: float = 2.0,
+    compare_plans: bool | None = None,
 ) -> int:
     """Run every section; returns the exit status (0 all measured, 1 a section failed, 2 skipped / errors).
 
@@ -334,6 +354,7 @@ def run_check(
     """
     deadline_at = time.time() + deadline_s if deadline_at is None else deadline_at
     check = Check(out_dir, smoke=smoke, deadline_at=deadline_at)
+    runs: list[TrainRuns] = []
 
     def on_alarm(signum, frame):
         raise DeadlineExceeded("the deadline was reached")
@@ -343,8 +364,11 @@ def run_check(
     overrides = SMOKE_OVERRIDES if smoke else ()
     options = None  # the training loop's: fast XLA options with train.fast_compile (set in SMOKE_OVERRIDES)
     warmup, iters = (1, 2) if smoke else (2, 5)
-    min_batch = min_batch or (1 if smoke else 4)
+    # Per-device batch 2 already gives the video DiT's matmuls 2 x 2 passes x 1,260 = 5,040 rows: a policy that
+    # recomputes less at batch 2-3 beats one that recomputes the dense layers at batch 8.
+    min_batch = min_batch or (1 if smoke else 2)
     max_batch = max_batch or (2 if smoke else 64)
+    compare_plans = not smoke if compare_plans is None else compare_plans
     try:
         limit_gb = device_memory_gb(smoke_memory_gb) if not smoke else smoke_memory_gb
         env = check.run("env", lambda: env_section(limit_gb))
@@ -356,25 +380,21 @@ def run_check(
             print(format_attention(attn), flush=True)
         cudnn_failed = attn is not None and any("error" in row["cudnn"] for row in attn.values())
         impl = "xla" if cudnn_failed else None
-        train = check.run(
-            "train",
-            lambda: train_section(
-                check,
-                config,
-                overrides,
-                limit_gb,
-                min_batch=min_batch,
-                max_batch=max_batch,
-                attention_impl=impl,
-                warmup=warmup,
-                iters=iters,
-                compile_options=options,
-            ),
-        )
-        if train is not None:
+
+        def train():
+            runs.append(
+                TrainRuns(
+                    check, config, overrides, limit_gb, min_batch=min_batch, max_batch=max_batch,
+                    attention_impl=impl, warmup=warmup, iters=iters,
+                )
+            )  # fmt: skip
+            return runs[0].run(runs[0].plan)
+
+        train_result = check.run("train", train)
+        if train_result is not None:
             check.log(
-                f"train: {train['step']['median_s'] * 1e3:.1f} ms/step at {train['per_device_batch']} per device, "
-                f"MFU {train['mfu']}, compile {train['compile_s']:.1f} s"
+                f"train: {train_result['step']['median_s'] * 1e3:.1f} ms/step at {train_result['per_device_batch']} "
+                f"per device, MFU {train_result['mfu']}, compile {train_result['compile_s']:.1f} s"
             )
         infer_cfg = load_config(config, overrides + ((f"--config.model.attention_impl={impl}",) if impl else ()))
         bench: list[InferBench] = []  # made by the first infer section that runs (zero weights of the model)
@@ -385,8 +405,16 @@ def run_check(
                 return infer_section(bench[0], b, with_vae=vae, warmup=warmup, iters=iters * 2, compile_options=options)
 
             check.run(name, infer)
+        if not compare_plans:
+            check.report["sections"]["train_alt"].update(status="not_requested", why="--smoke")
+        elif runs and runs[0].ran is not None and runs[0].alternative():
+            check.run("train_alt", lambda: runs[0].run(runs[0].alternative()))
+        else:
+            why = "no train result, or no other remat policy fits batch 1"
+            check.report["sections"]["train_alt"].update(status="not_applicable", why=why)
         sections = check.report["sections"].values()
-        complete = all(s["status"] == "ok" for s in sections) and not cudnn_failed
+        complete = all(s["status"] in ("ok", "not_requested", "not_applicable") for s in sections)
+        complete = complete and not cudnn_failed
         check.report["status"] = "ok" if complete else "incomplete"
         status = 0 if complete else 2
     except DeadlineExceeded:
@@ -400,6 +428,8 @@ def run_check(
         status = 1
     finally:
         signal.alarm(0)
+        for r in runs:
+            r.close()
         check.report["finished"] = _now()
         check.write()
     failure = check.report["failure"]
@@ -454,7 +484,7 @@ def _figures(name: str, r: dict[str, Any]):
                 else:
                     value = f.get("error") or f.get("why")
                 yield f"{shape} {row['q_shape']} {impl}", value
-    elif name == "train":
+    elif name in ("train", "train_alt"):
         s = r["step"]
         yield (
             "plan",

@@ -97,8 +97,9 @@ def bench_memory(
 
 
 def _mesh_size(config) -> int:
+    """Devices of the config's mesh (``make_mesh``: all of them with a -1, else the first ``prod(sizes)``)."""
     sizes = (config.mesh.data, config.mesh.fsdp, config.mesh.tensor, config.mesh.context)
-    return int(np.prod(mesh_shape(sizes, jax.device_count())))
+    return int(np.prod(mesh_shape(sizes, jax.device_count()) if -1 in sizes else sizes))
 
 
 def format_memory(rows: list[dict]) -> str:

@@ -12,6 +12,8 @@ initialisation (tens of seconds for the real model on a GPU, most of the CPU smo
 
 from __future__ import annotations
 
+import copy
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -115,7 +117,8 @@ def zero_arrays(abstract_tree):
 
 
 def synthetic_config(config):
-    """``config`` (modified in place and returned) set up for :class:`SyntheticTask`."""
+    """A copy of ``config`` set up for :class:`SyntheticTask` (the caller's config is left as it is)."""
+    config = copy.deepcopy(config)
     with config.unlocked():
         config.data.sources = [dict(SOURCE)]
         config.data.norm = {"state": "identity", "action": "identity"}

@@ -66,8 +66,8 @@ class StepSetup:
     """
 
     def __init__(self, config, workdir: str, *, donate: bool | None = None, like: StepSetup | None = None):
-        self.config = config
         self.task = synthetic_task(config, workdir)
+        self.config = config = self.task.config  # the synthetic copy (data and text replaced)
         self.rules = _rules(config)
         self.mesh = mesh_lib.make_mesh((config.mesh.data, config.mesh.fsdp, config.mesh.tensor, config.mesh.context))
         self.n_batch_shards = self.mesh.shape["data"] * self.mesh.shape["fsdp"]

@@ -1,6 +1,7 @@
 """Benchmark harness at tiny sizes: timing/override helpers, the agra_jax-vs-PyTorch step comparison
 (same weights, same inputs: equal losses), the train-step bench (FLOPs / MFU bookkeeping) and the AOT
-memory bench of the same step on the fixture's 2-device mesh (full remat needs less temporary memory), inference
+memory bench of the same step on the fixture's 2-device mesh (full remat needs less temporary memory; the budget and
+the largest buffers beside it), inference
 latency rows and the loader-vs-consumption ratio. The benchmark runs themselves are not tests."""
 
 from __future__ import annotations
@@ -78,6 +79,7 @@ def test_bench_train_flops_mfu_and_memory(tmp_path):
     assert row["n_devices"] == 2 and row["batch_size"] == 8
     assert 0 < row["temp_gb"] < r["temp_gb"], (row["temp_gb"], r["temp_gb"])
     assert row["peak_gb"] > row["state_gb"] > 0 and row["fits_80gb"]
+    assert row["budget"]["total_gb"] > row["state_gb"] and row["buffers"]["top"][0]["gb"] > 0  # explained
 
 
 def test_infer_rows():

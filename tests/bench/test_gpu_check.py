@@ -39,7 +39,8 @@ def test_gpu_check_smoke_writes_every_section(tmp_path):
     assert report["schema"] == "agra_jax.gpu_check/1" and report["mode"] == "smoke" and report["status"] == "ok"
     assert report["finished"] and report["failure"] is None
     sections = report["sections"]
-    assert list(sections) == ["env", "attention", "train", "infer_b1", "infer_b8", "infer_vae_b1"]
+    assert list(sections) == ["env", "attention", "train", "infer_b1", "infer_b8", "infer_vae_b1", "train_alt"]
+    assert sections.pop("train_alt")["status"] == "not_requested"  # the second remat policy: GPU runs only
     assert all(s["status"] == "ok" and s["seconds"] >= 0 for s in sections.values())
 
     env = sections["env"]["result"]
