@@ -4,6 +4,7 @@ whose data is not on this machine (configs load through :mod:`agra_jax.config.lo
 from __future__ import annotations
 
 import logging
+import math
 import os
 import statistics
 import time
@@ -17,8 +18,8 @@ def time_calls(fn: Callable[[], Any], *, warmup: int = 1, iters: int = 5) -> dic
     """Run ``fn`` ``warmup`` times untimed (the first call compiles), then ``iters`` timed calls.
 
     ``fn`` must synchronise itself (``jax.block_until_ready`` / ``.item()``). Returns seconds:
-    ``median_s`` (the figure reported), ``min_s``, ``mean_s``, ``first_s`` (the first warm-up call,
-    i.e. compile + run) and the raw ``times``.
+    ``median_s`` (the figure reported), ``p90_s``, ``min_s``, ``mean_s``, ``first_s`` (the first warm-up
+    call: compile + run unless compiled ahead) and the raw ``times``.
     """
     if iters < 1:
         raise ValueError(f"iters={iters}: need at least one timed call")
@@ -37,8 +38,10 @@ def time_calls(fn: Callable[[], Any], *, warmup: int = 1, iters: int = 5) -> dic
 
 
 def summarize(times: Sequence[float], first: float | None = None) -> dict[str, Any]:
+    ordered = sorted(times)
     return {
         "median_s": statistics.median(times),
+        "p90_s": ordered[min(len(ordered) - 1, math.ceil(0.9 * len(ordered)) - 1)],
         "min_s": min(times),
         "mean_s": statistics.fmean(times),
         "first_s": first,

@@ -99,6 +99,10 @@ def num_taps(cfg: BridgeConfig, num_blocks: int) -> int:
     return num_blocks if cfg.taps is None else len(cfg.taps)
 
 
+def _batch_sharded(x: jax.Array) -> jax.Array:
+    return nn.with_logical_constraint(x, ("activation_batch", "activation_length", "activation_embed"))
+
+
 class Bridge(nn.Module):
     """See the module docstring. ``num_blocks``: action-DiT blocks (length of the output)."""
 
@@ -116,7 +120,12 @@ class Bridge(nn.Module):
                 f" num_blocks={self.num_blocks}), got {hidden.shape}"
             )
         if cfg.shared or s == 1:
-            g = Proj(cfg, name="proj")(hidden.reshape(s * b, n, d)).reshape(s, b, n, d)
+            # Fold the sources into the batch sample-major ([B, S] -> B*S): with the batch axis sharded, each
+            # device's rows stay one contiguous block, so the fold keeps the sharding. Source-major ([S, B] ->
+            # S*B) interleaves the shards and XLA replicated the bridge on every device: the real config's step
+            # (fsdp 8, CPU AOT) ran the global batch's bridge per device, temporary memory 1,850 -> 280 GB.
+            x = _batch_sharded(jnp.swapaxes(hidden, 0, 1).reshape(b * s, n, d))
+            g = jnp.swapaxes(Proj(cfg, name="proj")(x).reshape(b, s, n, d), 0, 1)
         else:
             per_tap = nn.vmap(
                 Proj,
