@@ -10,7 +10,7 @@ import jax
 import numpy as np
 import pytest
 
-from agra_jax.models.video_dit_config import ConfigError
+from agra_jax.config.errors import ConfigError
 from agra_jax.training import mesh as mesh_lib
 from tests.helpers import build_demo_task, demo_config
 

@@ -8,8 +8,8 @@ import pytest
 from absl import flags
 from ml_collections import config_flags
 
+from agra_jax.config.errors import ConfigError
 from agra_jax.config.typed import wam_config_from
-from agra_jax.models.video_dit_config import ConfigError
 from agra_jax.training.targets import TargetSpec
 from tests.helpers import REPO, config_file
 
