@@ -101,6 +101,7 @@ BOUNDED: dict[str, Bounded] = {
     "agra_jax.analyze intervene": Bounded("toy", ("--samples=2", "--chunk=8"), ("DIR/intervene.json",)),
     "agra_jax.analyze pca": Bounded("toy", ("--samples=1",), ("DIR/pca.json",)),
     "agra_jax.analyze future": Bounded("toy", ("--samples=1", "--steps=1"), ("DIR/future.json",)),
+    "agra_jax.analyze text-attention": Bounded("toy", ("--samples=1",), ("DIR/text-attention.json",)),
     "agra_jax.serve": Bounded("real"),  # started, asked for actions, stopped (test_serve_command)
     "agra_jax.bench train": Bounded("", ("--warmup=1", "--iters=1", "--batch-size=2"), timeout=1200),
     "agra_jax.bench memory real.py": Bounded("", ()),
@@ -207,7 +208,7 @@ def test_readme_command_runs(key, places, request, tmp_path):
 
 def test_serve_command(places, real_workdir):
     """The README's serve line on the real-path WORKDIR: it answers ``/infer`` for an instruction of the data."""
-    from agra_jax.serve_client import PolicyClient
+    from agra_jax.serving.client import PolicyClient
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
