@@ -70,7 +70,7 @@ fi
 
 # ---- 2. the measurements, in one process
 if [ -z "$SMOKE" ]; then
-  export XLA_PYTHON_CLIENT_MEM_FRACTION="${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.94}"  # the largest batch that fits
+  export XLA_PYTHON_CLIENT_MEM_FRACTION="${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.90}"  # room for the largest batch; cuDNN and cuBLAS handles live outside
 fi
 SOFT=$(( START + DEADLINE - 15 ))  # sections stop here; 15 s remain for the final writes and the kill margin
 LEFT=$(( SOFT - $(date +%s) ))

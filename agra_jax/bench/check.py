@@ -250,10 +250,14 @@ class TrainRuns:
         return load_config(self.spec, self.overrides + extra)
 
     def alternative(self) -> list[dict]:
-        """The plan's best candidate with a remat policy other than the one that ran (for ``train_alt``)."""
+        """For ``train_alt``: the plan's next policy that recomputes more (at its larger batch) than the one that
+        ran, else any other policy of the plan."""
         if self.ran is None:
             raise RuntimeError("train_alt needs the train section's result")
-        return [c for c in self.plan if c["video_remat"] != self.ran["video_remat"]][:1]
+        order = [video for video, _ in POLICIES]
+        ran = order.index(self.ran["video_remat"])
+        slower = [c for c in self.plan if order.index(c["video_remat"]) > ran]
+        return (slower or [c for c in self.plan if c["video_remat"] != self.ran["video_remat"]])[:1]
 
     def run(self, queue: list[dict]) -> dict[str, Any]:
         check, limit_gb = self.check, self.limit_gb
@@ -405,6 +409,7 @@ def run_check(
                 return infer_section(bench[0], b, with_vae=vae, warmup=warmup, iters=iters * 2, compile_options=options)
 
             check.run(name, infer)
+        bench.clear()  # the inference weights (10 GB for the real model) leave the device before train_alt
         if not compare_plans:
             check.report["sections"]["train_alt"].update(status="not_requested", why="--smoke")
         elif runs and runs[0].ran is not None and runs[0].alternative():

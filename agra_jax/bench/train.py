@@ -17,6 +17,7 @@ with MFU against ``PEAK_TFLOPS`` of the device kind, the compiler's memory figur
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import tempfile
 import time
@@ -77,7 +78,8 @@ class StepSetup:
         with self.context():
             if like is None:
                 self.abstract_state, *self._state_fns, _ = build_state_fns(self.task, config, self.mesh)
-                frozen_boxed = jax.eval_shape(lambda: init_frozen(self.task))
+                with _quiet("agra_jax.train"):  # shapes only: "randomly initialised" does not apply to zeros
+                    frozen_boxed = jax.eval_shape(lambda: init_frozen(self.task))
                 self.frozen_sh = _frozen_shardings(frozen_boxed, self.mesh, self.rules)
                 self.frozen = _abstract(mesh_lib.unbox(frozen_boxed), self.frozen_sh)
             else:
@@ -101,6 +103,17 @@ class StepSetup:
     def lower(self):
         with self.context():
             return self.jitted.lower(self.abstract_state, self.frozen, self.batch)
+
+
+@contextlib.contextmanager
+def _quiet(logger: str):
+    log = logging.getLogger(logger)
+    level = log.level
+    log.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        log.setLevel(level)
 
 
 def memory_figures(compiled) -> dict[str, float] | None:

@@ -1,6 +1,6 @@
-"""``launch/gpu_check.sh --smoke``: the GPU check's code path on CPU writes every section in the JSON schema;
-a failure stops the run with exit 1 and keeps what was measured; sections past the deadline are skipped (exit 2);
-the train / memory / infer benchmarks run with grain, tensorflow, PyAV, tensorboardX, torch and PIL unimportable."""
+"""``launch/gpu_check.sh --smoke``: the GPU check's code path on CPU writes every section in the JSON schema, with
+grain, tensorflow, PyAV, tensorboardX, torch and PIL unimportable (the train / memory / infer benchmarks need none);
+a failure stops the run with exit 1 and keeps what was measured; sections past the deadline are skipped (exit 2)."""
 
 from __future__ import annotations
 
@@ -15,9 +15,32 @@ from agra_jax.bench.synthetic import SMOKE_OVERRIDES
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _env() -> dict[str, str]:
-    """One CPU device, the test session's persistent XLA cache (identical programs compile once)."""
-    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="", PYTHONPATH=str(ROOT))
+# Installed as sitecustomize.py: every Python process of the run finds these packages unimportable.
+BLOCKER = """
+import sys
+
+BLOCKED = {"grain", "tensorflow", "tensorflow_datasets", "av", "tensorboardX", "torch", "PIL"}
+
+
+class Block:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in BLOCKED:
+            raise ModuleNotFoundError(f"No module named {name!r} (blocked: the benchmarks must run without it)")
+
+
+sys.meta_path.insert(0, Block())
+"""
+
+
+def _env(blocked: Path | None = None) -> dict[str, str]:
+    """One CPU device, the test session's persistent XLA cache (identical programs compile once); with
+    ``blocked`` (a directory) the loader's packages, torch and PIL cannot be imported."""
+    path = str(ROOT)
+    if blocked is not None:
+        blocked.mkdir(exist_ok=True)
+        (blocked / "sitecustomize.py").write_text(BLOCKER)
+        path = f"{blocked}{os.pathsep}{path}"
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="", PYTHONPATH=path)
     if os.environ.get("AGRA_TEST_XLA_CACHE"):
         env["AGRA_JAX_CACHE_DIR"] = os.path.abspath(os.environ["AGRA_TEST_XLA_CACHE"])
     return env
@@ -28,10 +51,11 @@ def _timing(t: dict) -> None:
 
 
 def test_gpu_check_smoke_writes_every_section(tmp_path):
+    """The train, memory (budget, compiled memory, buffers) and infer paths, with the blocked packages."""
     out = tmp_path / "out"
     proc = subprocess.run(
         ["bash", str(ROOT / "launch/gpu_check.sh"), "--smoke", "--out", str(out)],
-        capture_output=True, text=True, env=_env(), timeout=600,
+        capture_output=True, text=True, env=_env(tmp_path / "blocked"), timeout=600,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "[" in proc.stdout and "train: done" in proc.stdout  # timestamped progress
@@ -102,38 +126,15 @@ def test_gpu_check_skips_what_the_deadline_leaves_no_time_for(tmp_path):
     assert "skipped" in (tmp_path / "gpu_check.md").read_text()
 
 
-BLOCKER = """
-import sys
-BLOCKED = {"grain", "tensorflow", "tensorflow_datasets", "av", "tensorboardX", "torch", "PIL"}
-
-
-class Block:
-    def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] in BLOCKED:
-            raise ModuleNotFoundError(f"No module named {name!r} (blocked: the benchmarks must run without it)")
-
-
-sys.meta_path.insert(0, Block())
-from agra_jax.bench.__main__ import main
-
-for argv in ARGVS:
-    assert main(argv) == 0, argv
-print("imported:", sorted({m.split(".")[0] for m in sys.modules} & BLOCKED))
-"""
-
-
-def test_benchmarks_run_without_the_loader_and_torch_packages():
-    smoke = ["--config=configs/real.py", *SMOKE_OVERRIDES]
-    argvs = [
-        ["memory", *smoke, "--devices=1", "--remat=save_attn", "--per-device-batch=2", "--no-compile"],
-        ["train", *smoke, "--config.mesh.data=1", "--config.model.video_remat=none", "--config.model.head_remat=none",
-         "--warmup=1", "--iters=1"],
-        ["infer", *smoke, "--batch-sizes=1", "--warmup=1", "--iters=1"],
-    ]  # fmt: skip
-    code = f"ARGVS = {argvs!r}\n" + BLOCKER
-    proc = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env=_env(), cwd=ROOT, timeout=600
+def test_bench_memory_runs_without_the_loader_and_torch_packages(tmp_path):
+    """The CLI entry (the smoke test above runs the train and infer functions, compiled, the same way)."""
+    env = _env(tmp_path / "blocked")
+    proc = subprocess.run([sys.executable, "-c", "import torch"], capture_output=True, text=True, env=env)
+    assert proc.returncode != 0 and "blocked" in proc.stderr  # the blocker is in force in every process
+    argv = ["memory", "--config=configs/real.py", *SMOKE_OVERRIDES, "--devices=1", "--per-device-batch=2"]
+    code = (
+        f"from agra_jax.bench.__main__ import main\nassert main({[*argv, '--remat=save_attn', '--no-compile']!r}) == 0"
     )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert "imported: []" in proc.stdout
-    assert "step time:" in proc.stdout and "from latents" in proc.stdout and "analytic budget" in proc.stdout
+    assert "analytic budget" in proc.stdout and "video DiT residuals (save_attn)" in proc.stdout
