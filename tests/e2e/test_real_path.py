@@ -232,9 +232,8 @@ def test_serve_answers_a_known_instruction(trained):
     JAX policy's actions for the request's seed, and refuses an instruction missing from the text cache."""
     import socket
 
-    from agra_jax.serving.client import PolicyClient, PolicyServerError
-
     import agra_jax
+    from agra_jax.serving.client import PolicyClient, PolicyServerError
 
     workdir = trained["torch"]["head_finetune"]
     with socket.socket() as s:
