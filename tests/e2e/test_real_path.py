@@ -156,7 +156,7 @@ def test_three_stages_from_torch_and_from_to_jax_dirs_agree(trained):
             assert np.isfinite(a["loss"]), (stage, a)
             np.testing.assert_allclose(a["loss"], b["loss"], rtol=1e-6, err_msg=stage)
     first = {stage: _metrics(trained["torch"][stage])[0] for stage in STAGES}
-    assert first["video_only"].get("loss_action") is None and first["video_only"]["loss_agra"] > 0
+    assert first["video_only"].get("loss_action") is None and first["video_only"].get("loss_agra") is None  # L_vid
     assert all(first["joint"][k] > 0 for k in ("loss_video", "loss_action", "loss_agra"))
     assert first["head_finetune"].get("loss_video") is None and first["head_finetune"]["loss_action"] > 0
 

@@ -71,7 +71,7 @@ def test_changed_vae_fails_in_policy_eval_serve_and_export(trained, tmp_path):
     with pytest.raises(InputChangedError, match=changed):
         eval_cli.main([f"--checkpoint={step}", f"--out={tmp_path / 'eval'}"])
     with pytest.raises(InputChangedError, match=changed):
-        serve.main([f"--checkpoint={step}", "--port=0", "--no_warmup"])
+        serve.main([f"--checkpoint={step}", "--port=0", "--max_batch=1"])
     with pytest.raises(InputChangedError, match=changed):
         convert(["to-torch", f"--checkpoint={step}", f"--out={tmp_path / 'out'}"])
     assert not os.path.exists(tmp_path / "out")
