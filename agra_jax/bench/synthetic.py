@@ -121,7 +121,7 @@ def synthetic_config(config):
     config = copy.deepcopy(config)
     with config.unlocked():
         config.data.sources = [dict(SOURCE)]
-        config.data.norm = {"state": "identity", "action": "identity"}
+        config.data.norm = (("state", "identity"), ("action", "identity"))
         config.data.stats_path = ""
         config.data.num_workers = 0
         if config.text.kind == "cache":
