@@ -124,6 +124,7 @@ def synthetic_config(config):
         config.data.norm = (("state", "identity"), ("action", "identity"))
         config.data.stats_path = ""
         config.data.num_workers = 0
+        config.init.allow_random = True  # zero weights: step time and memory do not depend on their values
         if config.text.kind == "cache":
             config.text.kind = "hashed"
         if "toyworld" in config:
