@@ -43,7 +43,7 @@ def attention_shapes(config, per_device_batch: int) -> dict[str, tuple[tuple[int
     if cfg.lambda_action > 0:
         seqs = per_device_batch * len(cfg.bridge_sources)
         shapes["bridge self"] = ((seqs, n, br.num_heads, br.head_dim),) * 2
-    if cfg.agra and config.target.kind in ("dinov2", "siglip"):
+    if cfg.agra and (config.target.kind or cfg.target_encoder) in ("dinov2", "siglip"):  # "": the variant's
         enc = TargetSpec.from_config(config.target, cfg).encoder
         tokens = (enc.image_size[0] // enc.patch_size) * (enc.image_size[1] // enc.patch_size) + 1 + enc.num_registers
         shapes[f"target encoder ({enc.family})"] = (
