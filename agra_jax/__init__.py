@@ -3,11 +3,11 @@
 ``agra_jax.load_policy(checkpoint)`` returns the deployable JAX policy (see :mod:`agra_jax.policy`);
 ``agra_jax.convert.load_torch(kind, path)`` imports public PyTorch weights.
 """
+from agra_jax.policy import load_policy as _load
 
 
 def load_policy(checkpoint: str):
     """The JAX policy of a training checkpoint (step directory or workdir); see :mod:`agra_jax.policy`."""
-    from agra_jax.policy import load_policy as _load
 
     return _load(checkpoint)
 

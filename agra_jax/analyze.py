@@ -19,6 +19,12 @@ import logging
 import os
 import sys
 
+from agra_jax.diagnostics import attention, future, intervene, pca, text_attention
+from agra_jax.diagnostics.data import load_samples
+from agra_jax.diagnostics.forward import Passes
+from agra_jax.diagnostics.render import write_json
+from agra_jax.policy import load_policy, resolve_checkpoint
+
 COMMANDS = ("attention", "intervene", "pca", "future", "text-attention")
 
 
@@ -43,11 +49,6 @@ def parser() -> argparse.ArgumentParser:
 def analyze(args: argparse.Namespace, passes=None) -> dict:
     """Run one command; ``passes`` (a :class:`agra_jax.diagnostics.forward.Passes` over the policy of
     ``args.checkpoint``) may be reused across commands, with its compiled functions."""
-    from agra_jax.diagnostics import attention, future, intervene, pca, text_attention
-    from agra_jax.diagnostics.data import load_samples
-    from agra_jax.diagnostics.forward import Passes
-    from agra_jax.diagnostics.render import write_json
-    from agra_jax.policy import load_policy, resolve_checkpoint
 
     step_dir = resolve_checkpoint(args.checkpoint)
     passes = Passes(load_policy(step_dir)) if passes is None else passes

@@ -23,9 +23,17 @@ import time
 
 import numpy as np
 
+from agra_jax.data.config import DataConfig
+from agra_jax.data.normalize import Normalizer
+from agra_jax.data.pipeline import open_source
+from agra_jax.data.video import resize
+from agra_jax.demo.recipe import evaluate as closed_loop
+from agra_jax.diagnostics.data import checkpoint_workdir, source_config
+from agra_jax.policy import load_policy, resolve_checkpoint
+from agra_jax.toyworld.lerobot_writer import write_dataset
+
 
 def _heldout_toyworld(policy, out: str, split: str, episodes: int, seed: int) -> str:
-    from agra_jax.toyworld.lerobot_writer import write_dataset
 
     t = policy.config.toyworld
     root = os.path.join(out, f"heldout_{split}_seed{t.data_seed + 1 + seed}")
@@ -38,8 +46,6 @@ def _heldout_toyworld(policy, out: str, split: str, episodes: int, seed: int) ->
 def _action_normalizer(policy, step_dir: str, source):
     """The training normaliser of the first source's actions (offset/scale and the q99 clip), from the
     checkpoint's stats asset."""
-    from agra_jax.data.config import DataConfig
-    from agra_jax.data.normalize import Normalizer
 
     with open(os.path.join(step_dir, "stats", "metadata")) as fh:
         stats = json.load(fh).get("stats", {})
@@ -51,9 +57,6 @@ def _action_normalizer(policy, step_dir: str, source):
 
 def offline_errors(policy, step_dir: str, data: str, *, episodes: int, window_stride: int, batch: int, seed: int):
     """Per-step error arrays over all windows of the first ``episodes`` episodes of ``data``."""
-    from agra_jax.data.pipeline import open_source
-    from agra_jax.data.video import resize
-    from agra_jax.diagnostics.data import source_config
 
     cfg, emb = source_config(policy, step_dir, data)
     source = open_source(dataclasses.replace(cfg, episodes=()))
@@ -121,8 +124,6 @@ def offline_errors(policy, step_dir: str, data: str, *, episodes: int, window_st
 
 
 def evaluate(args: argparse.Namespace, policy=None) -> dict:
-    from agra_jax.diagnostics.data import checkpoint_workdir
-    from agra_jax.policy import load_policy, resolve_checkpoint
 
     step_dir = resolve_checkpoint(args.checkpoint)
     policy = load_policy(step_dir) if policy is None else policy
@@ -149,7 +150,6 @@ def evaluate(args: argparse.Namespace, policy=None) -> dict:
     off = report["offline"]["normalized"]
     print(f"offline: normalised MSE {off['mse']:.4f} (per step {np.round(off['mse_per_step'], 4).tolist()})")
     if toy and args.closed_loop_episodes > 0:
-        from agra_jax.demo.recipe import evaluate as closed_loop
 
         splits = args.splits.split(",") if args.splits else list(policy.config.toyworld.eval_splits)
         report["closed_loop"] = closed_loop(

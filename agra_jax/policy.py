@@ -23,11 +23,17 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from agra_jax.config.saved import saved_config
+from agra_jax.config.typed import wam_config_from
 from agra_jax.data.hashed_text import hashed_text_table
+from agra_jax.data.text import load_text_table
+from agra_jax.data.video import resize
 from agra_jax.models import vae as vae_lib
 from agra_jax.models.wam import sample_actions
 from agra_jax.models.wam_config import WAMConfig
-from agra_jax.training.checkpoints import ASSETS_FORMAT
+from agra_jax.training.checkpoints import ASSETS_FORMAT, restore_params
+from agra_jax.training.fingerprints import run_inputs, verify
+from agra_jax.training.frozen import vae_params
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,7 +149,6 @@ class Policy:
             raise ValueError(f"obs['image'] must be uint8 [B, H, W, 3], got {image.dtype} {image.shape}")
         b = image.shape[0]
         if tuple(image.shape[1:3]) != self.image_size:
-            from agra_jax.data.video import resize
 
             image = resize(image, self.image_size, self.resize_mode)
         emb = np.asarray(obs["embodiment_id"], np.int32).reshape(-1)
@@ -236,12 +241,6 @@ def restore_policy_inputs(step_dir: str) -> dict[str, Any]:
     """Everything a policy needs from checkpoint step dir ``step_dir``, checked: ``params``, ``config_json`` (as
     saved), ``config`` (laid over today's base), ``cfg`` (WAMConfig), ``assets``, ``vae_cfg``, ``vae_params`` and
     ``text_table`` -- the VAE and text cache only after their files are verified to be the ones training used."""
-    from agra_jax.config.saved import saved_config
-    from agra_jax.config.typed import wam_config_from
-    from agra_jax.data.text import load_text_table
-    from agra_jax.training.checkpoints import restore_params
-    from agra_jax.training.fingerprints import run_inputs, verify
-    from agra_jax.training.frozen import vae_params
 
     params, config_json, assets = restore_params(step_dir)
     if assets.get("format") != ASSETS_FORMAT:

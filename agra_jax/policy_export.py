@@ -26,6 +26,8 @@ import numpy as np
 from agra_jax.convert import cosmos
 from agra_jax.convert.export import DTYPES, _cast, check_params, export_vae, export_video_dit, save_safetensors
 from agra_jax.convert.policy_keymap import params_to_torch
+from agra_jax.models.wam import abstract_params
+from agra_jax.policy import resolve_checkpoint, restore_policy_inputs
 
 POLICY_FORMAT = "agra_jax.torch_policy/1"
 REQUIRED_ITEMS = ("params", "config", "stats")
@@ -43,8 +45,6 @@ def _check_items(step_dir: str) -> None:
 def load_checkpoint(checkpoint: str) -> dict[str, Any]:
     """Everything the policy needs from a checkpoint, validated (:func:`agra_jax.policy.restore_policy_inputs`),
     as numpy: params, configs, assets, VAE, text table."""
-    from agra_jax.models.wam import abstract_params
-    from agra_jax.policy import resolve_checkpoint, restore_policy_inputs
 
     if os.path.isdir(checkpoint) and not os.path.isdir(os.path.join(checkpoint, "params")):
         if any(os.path.isdir(os.path.join(checkpoint, i)) for i in ("config", "stats", "state")):

@@ -15,11 +15,16 @@ import logging
 import os
 import sys
 
+import jax
 from absl import app, flags
+from absl import logging as absl_logging
 
 from agra_jax.config.loader import define_config
 from agra_jax.demo.recipe import evaluate_demo, prepare_toyworld_data
 from agra_jax.training import multihost
+from agra_jax.training.loop import train
+from agra_jax.training.resume import check_resume
+from agra_jax.training.task import build_task
 
 _CONFIG = define_config(help_string="Training config file (configs/*.py[:args]); --config.a.b=value overrides.")
 _WORKDIR = flags.DEFINE_string("workdir", None, "Run directory (checkpoints, metrics, plots).")
@@ -35,18 +40,13 @@ def main(argv: list[str]) -> None:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     if _WORKDIR.value is None:
         raise app.UsageError("--workdir is required")
-    from absl import logging as absl_logging
 
     if not flags.FLAGS["verbosity"].present:  # orbax/grain INFO lines would drown the progress bar
         absl_logging.set_verbosity(absl_logging.WARNING)
         logging.getLogger().setLevel(logging.WARNING)  # libraries on the std logger (orbax) inherit the root's
         logging.getLogger("agra_jax").setLevel(logging.INFO)
     multihost.initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)
-    import jax
 
-    from agra_jax.training.loop import train
-    from agra_jax.training.resume import check_resume
-    from agra_jax.training.task import build_task
 
     config = _CONFIG.value
     if config.train.compilation_cache:

@@ -29,6 +29,16 @@ import os
 import subprocess
 import sys
 
+from agra_jax.bench.check import run_check
+from agra_jax.bench.compare_torch import compare_torch, format_compare
+from agra_jax.bench.data import bench_loader, format_loader
+from agra_jax.bench.infer import bench_infer, format_infer
+from agra_jax.bench.memory import bench_memory, format_memory
+from agra_jax.bench.train import bench_train, format_train
+from agra_jax.bench.vae import bench_vae, format_vae
+from agra_jax.compile_cache import enable_compilation_cache
+from agra_jax.config.loader import load_config
+
 DEFAULT_CONFIG = {"train": "configs/demo.py", "memory": "configs/real.py", "infer": "configs/demo.py"}
 COMMANDS = ("train", "memory", "infer", "data", "vae", "check")
 
@@ -89,10 +99,8 @@ def main(argv: list[str] | None = None) -> int:
             os.environ["JAX_PLATFORMS"] = "cpu"
             flags = os.environ.get("XLA_FLAGS", "").split()
             os.environ["XLA_FLAGS"] = " ".join(f for f in flags if "force_host_platform_device_count" not in f)
-        from agra_jax.compile_cache import enable_compilation_cache
 
         enable_compilation_cache()
-        from agra_jax.bench.check import run_check
 
         return run_check(
             args.out,
@@ -114,15 +122,12 @@ def main(argv: list[str] | None = None) -> int:
             flags = os.environ.get("XLA_FLAGS", "")
             os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={counts[0]}".strip()
 
-    from agra_jax.compile_cache import enable_compilation_cache
 
     enable_compilation_cache()
-    from agra_jax.config.loader import load_config
 
     spec = args.config or DEFAULT_CONFIG.get(args.what)
     config = load_config(spec, overrides) if spec else None
     if args.what == "train" and args.compare_torch:
-        from agra_jax.bench.compare_torch import compare_torch, format_compare
 
         result = compare_torch(
             config,
@@ -133,12 +138,10 @@ def main(argv: list[str] | None = None) -> int:
         )
         text = format_compare(result)
     elif args.what == "train":
-        from agra_jax.bench.train import bench_train, format_train
 
         result = bench_train(config, warmup=args.warmup, iters=args.iters)
         text = format_train(result)
     elif args.what == "memory":
-        from agra_jax.bench.memory import bench_memory, format_memory
 
         if args.head_remat:
             with config.unlocked():
@@ -152,18 +155,15 @@ def main(argv: list[str] | None = None) -> int:
         )
         text = format_memory(result)
     elif args.what == "infer":
-        from agra_jax.bench.infer import bench_infer, format_infer
 
         sizes = tuple(int(x) for x in args.batch_sizes.split(","))
         result = bench_infer(config, batch_sizes=sizes, warmup=args.warmup, iters=args.iters)
         text = format_infer(result, config)
     elif args.what == "data":
-        from agra_jax.bench.data import bench_loader, format_loader
 
         result = bench_loader(config, consume=args.consume, num_workers=args.num_workers, num_batches=args.iters)
         text = format_loader(result)
     else:
-        from agra_jax.bench.vae import bench_vae, format_vae
 
         result = bench_vae(config, iters=args.iters)
         text = format_vae(result)

@@ -31,8 +31,14 @@ import jax
 import numpy as np
 
 from agra_jax.bench.common import summarize
+from agra_jax.config.typed import wam_config_from
+from agra_jax.convert.policy_keymap import params_to_torch
+from agra_jax.models import vae as vae_lib
 from agra_jax.models.wam import compute_loss, draw_noise, init_wam
 from agra_jax.models.wam_config import WAMConfig
+from agra_jax.training.loop import donates_state
+from agra_jax.training.optim import group_of, make_optimizer, param_labels, trainable_groups
+from agra_jax.training.step import init_train_state, make_train_step
 
 
 def small_wam_config(config) -> tuple[WAMConfig, tuple[int, int, int], int]:
@@ -40,8 +46,6 @@ def small_wam_config(config) -> tuple[WAMConfig, tuple[int, int, int], int]:
 
     The remat policies stay the config's: they are a speed choice of the JAX side (the demo's ``save_attn``
     is faster on CPU than keeping every residual), the torch reference keeps its activations."""
-    from agra_jax.config.typed import wam_config_from
-    from agra_jax.models import vae as vae_lib
 
     cfg = wam_config_from(config)
     cfg = cfg.replace(
@@ -80,8 +84,8 @@ def model_batch(cfg: WAMConfig, batch: int, grid: tuple[int, int, int], text_len
 def _install_resize_shim() -> None:
     """diffusers' Cosmos resizes the padding mask with torchvision, which does not import beside the CPU
     torch here; for tensors that call is ``F.interpolate(mode="nearest")``."""
-    import torch
-    from diffusers.models.transformers import transformer_cosmos
+    import torch  # optional: the PyTorch reference
+    from diffusers.models.transformers import transformer_cosmos  # optional: the PyTorch reference
 
     if getattr(transformer_cosmos, "transforms", None) is not None:
         return
@@ -96,9 +100,6 @@ def _install_resize_shim() -> None:
 
 def jax_trainer(cfg: WAMConfig, params: dict, config) -> tuple[Any, Any]:
     """``(state, step)``: the project's train step on precomputed inputs (``frozen`` is empty)."""
-    from agra_jax.training.loop import donates_state
-    from agra_jax.training.optim import make_optimizer, param_labels
-    from agra_jax.training.step import init_train_state, make_train_step
 
     labels = param_labels(params, config.train.stage, cfg.freeze_backbone)
     tx, schedules = make_optimizer(config.optim, config.train.num_steps, labels)
@@ -113,7 +114,7 @@ def jax_trainer(cfg: WAMConfig, params: dict, config) -> tuple[Any, Any]:
 
 
 def _torch_noise(cfg: WAMConfig, batch: dict, gen) -> dict:
-    import torch
+    import torch  # optional: the PyTorch reference
 
     x0 = batch["latents"]
     b, k = x0.shape[0], batch["actions"].shape[1]
@@ -134,11 +135,9 @@ def _torch_noise(cfg: WAMConfig, batch: dict, gen) -> dict:
 
 def torch_trainer(cfg: WAMConfig, params: dict, config):
     """``(model, step)``: the torch reference with ``params`` loaded strictly and its AdamW step."""
-    import torch
+    import torch  # optional: the PyTorch reference
 
-    from agra_jax.convert.policy_keymap import params_to_torch
-    from agra_jax.torch_ref import WorldActionModel
-    from agra_jax.training.optim import group_of, trainable_groups
+    from agra_jax.torch_ref import WorldActionModel  # needs torch
 
     _install_resize_shim()
     model = WorldActionModel(cfg)
@@ -174,7 +173,7 @@ def torch_trainer(cfg: WAMConfig, params: dict, config):
 
 
 def _torch_batch(batch: dict) -> dict:
-    import torch
+    import torch  # optional: the PyTorch reference
 
     out = {k: torch.from_numpy(np.array(v)) for k, v in batch.items()}
     out["embodiment_id"] = out["embodiment_id"].long()
@@ -200,7 +199,7 @@ def compare_torch(
     (default: torch's own choice). The first step of each side is untimed (``first_s``), then
     ``warmup - 1`` more.
     """
-    import torch
+    import torch  # optional: the PyTorch reference
 
     cfg, grid, text_len = small_wam_config(config)
     b = batch_size or int(config.train.batch_size)

@@ -14,8 +14,10 @@ import tempfile
 import time
 from typing import Any
 
+from agra_jax.bench.common import ensure_bench_data
 from agra_jax.data.pipeline import make_train_iterator
 from agra_jax.data.synthetic import write_lerobot
+from agra_jax.training.task import build_task
 
 REAL_WINDOW = {"num_frames": 17, "frame_stride": 3, "action_horizon": 48, "image_size": (192, 336)}
 
@@ -63,8 +65,6 @@ def bench_data(
 
 def consumption_at_mfu(config, *, target_mfu: float = 0.55, peak_tflops: float = 989.0) -> float:
     """Samples/s one accelerator consumes running ``config``'s step at ``target_mfu`` (analytic FLOPs)."""
-    from agra_jax.bench.common import ensure_bench_data
-    from agra_jax.training.task import build_task
 
     with tempfile.TemporaryDirectory() as tmp:
         task = build_task(ensure_bench_data(config, tmp), tmp)

@@ -20,6 +20,11 @@ import json
 import sys
 from collections.abc import Sequence
 
+from agra_jax.convert import load_torch
+from agra_jax.convert.export import export_weights
+from agra_jax.convert.jax_params import load_converted, save_converted
+from agra_jax.policy_export import export_policy
+
 KINDS = ("cosmos", "dinov2", "siglip", "wan_vae")
 
 
@@ -40,8 +45,6 @@ def _overrides(pairs: Sequence[str]) -> dict:
 def to_jax(kind: str, src: str, out: str, overrides: dict | None = None) -> str:
     """Convert PyTorch weights at ``src`` (strict) and save them with ``jax_params.save_converted``."""
 
-    from agra_jax.convert import load_torch
-    from agra_jax.convert.jax_params import save_converted
 
     if kind not in KINDS:
         raise ValueError(f"--kind={kind!r} unknown; choose one of {list(KINDS)}")
@@ -53,8 +56,6 @@ def to_jax(kind: str, src: str, out: str, overrides: dict | None = None) -> str:
 
 
 def converted_to_torch(src: str, out: str, dtype: str = "float32") -> str:
-    from agra_jax.convert.export import export_weights
-    from agra_jax.convert.jax_params import load_converted
 
     kind, cfg, params = load_converted(src)
     return export_weights(kind, params, cfg, out, dtype=dtype)
@@ -82,7 +83,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(f"--kind={args.kind!r} unknown; choose one of {list(KINDS)}")
         print(to_jax(args.kind, args.src, args.out, _overrides(args.set)))
     elif args.checkpoint:
-        from agra_jax.policy_export import export_policy
 
         dirs = export_policy(args.checkpoint, args.out, dtype=args.dtype, video_format=args.video_format)
         print(json.dumps(dirs, indent=2))

@@ -18,6 +18,7 @@ import os
 from collections.abc import Mapping
 from typing import Any
 
+import ml_dtypes
 import numpy as np
 
 from agra_jax.config.errors import ConfigError
@@ -35,7 +36,6 @@ DTYPES = ("float32", "bfloat16")
 def _cast(state: Mapping[str, np.ndarray], dtype: str) -> dict[str, np.ndarray]:
     if dtype not in DTYPES:
         raise ValueError(f"--dtype={dtype!r}: use one of {DTYPES}")
-    import ml_dtypes
 
     target = np.float32 if dtype == "float32" else ml_dtypes.bfloat16
     return {k: np.ascontiguousarray(np.asarray(v, np.float32).astype(target)) for k, v in state.items()}
@@ -56,8 +56,8 @@ def check_params(params: Mapping[str, Any], abstract: Mapping[str, Any], what: s
 
 def save_safetensors(state: Mapping[str, np.ndarray], path: str, metadata: Mapping[str, str] | None = None) -> None:
     """Write numpy tensors (bf16 included) with torch-compatible dtypes."""
-    import torch
-    from safetensors.torch import save_file
+    import torch  # optional: only to write torch-compatible files
+    from safetensors.torch import save_file  # needs torch: only to write torch-compatible files
 
     def to_torch(a: np.ndarray):
         if a.dtype.name == "bfloat16":

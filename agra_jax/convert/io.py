@@ -10,7 +10,10 @@ import os
 import pickle
 from collections.abc import Mapping
 
+import ml_dtypes
 import numpy as np
+from safetensors.flax import load_file as load_flax
+from safetensors.numpy import load_file
 
 StateDict = dict[str, np.ndarray]
 
@@ -25,20 +28,17 @@ def _torch_to_numpy(tensor) -> np.ndarray:
 
     tensor = tensor.detach().cpu()
     if tensor.dtype == torch.bfloat16:
-        import ml_dtypes
 
         return tensor.view(torch.int16).numpy().view(ml_dtypes.bfloat16)
     return tensor.numpy()
 
 
 def _read_safetensors(path: str) -> StateDict:
-    from safetensors.numpy import load_file
 
     try:
         return dict(load_file(path))
     except Exception as err:  # bf16 files: numpy backend cannot always decode, fall back to flax
         try:
-            from safetensors.flax import load_file as load_flax
 
             return {k: np.asarray(v) for k, v in load_flax(path).items()}
         except Exception:

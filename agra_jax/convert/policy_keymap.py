@@ -16,6 +16,7 @@ import numpy as np
 
 from agra_jax.convert import cosmos
 from agra_jax.convert.keymaps import IDENTITY, LINEAR, Rule, flax_to_torch, torch_to_flax
+from agra_jax.models.wam import abstract_params
 from agra_jax.models.wam_config import WAMConfig
 
 
@@ -96,7 +97,6 @@ def rules(cfg: WAMConfig) -> list[Rule]:
 
 def torch_to_params(state_dict: Mapping[str, Any], cfg: WAMConfig, *, source: str = "policy state dict") -> dict:
     """Strict import of a torch-reference state dict into the JAX parameter dict (numpy leaves)."""
-    from agra_jax.models.wam import abstract_params
 
     state = {k: np.asarray(v.detach().cpu().numpy() if hasattr(v, "detach") else v) for k, v in state_dict.items()}
     return torch_to_flax(state, rules(cfg), abstract_params(cfg), source=source)

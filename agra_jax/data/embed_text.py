@@ -14,15 +14,18 @@ from __future__ import annotations
 
 import json
 
+from absl import flags
+
 from agra_jax.config.errors import ConfigError
 from agra_jax.config.loader import define_config
+from agra_jax.data.pipeline import instruction_vocab
 from agra_jax.data.text import MAX_LENGTH, check_chat_template, encode, save_text_cache
 
 
 def load_encoder(model_path: str, tokenizer_path: str = "", device: str = "cpu", torch_dtype: str = "bfloat16"):
     """A transformers ``Qwen2_5_VLForConditionalGeneration`` and its tokenizer from local directories."""
     import torch  # optional dependency: only this command runs the text encoder
-    from transformers import AutoTokenizer, Qwen2_5_VLForConditionalGeneration
+    from transformers import AutoTokenizer, Qwen2_5_VLForConditionalGeneration  # optional: only to embed text
 
     tokenizer = AutoTokenizer.from_pretrained(tokenizer_path or model_path, local_files_only=True)
     check_chat_template(tokenizer, tokenizer_path or model_path)  # before reading the (7B) weights
@@ -39,7 +42,6 @@ def embedding_width(model) -> int:
 
 
 def main(argv) -> None:
-    from absl import flags
 
     f = flags.FLAGS
     max_length = f.max_length
@@ -47,7 +49,6 @@ def main(argv) -> None:
         with open(f.instructions) as fh:
             texts = sorted(set(json.load(fh)))
     elif f.config is not None:
-        from agra_jax.data.pipeline import instruction_vocab
 
         cfg = f.config
         texts = instruction_vocab(cfg.data if "data" in cfg else cfg)
@@ -67,7 +68,6 @@ def main(argv) -> None:
 
 
 def _define_flags() -> None:
-    from absl import flags
 
     define_config(help_string="training config (uses its data and text blocks)")
     flags.DEFINE_string("instructions", "", "JSON list of instructions instead of --config")

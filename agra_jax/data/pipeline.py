@@ -36,11 +36,15 @@ import logging
 
 import grain
 import numpy as np
+import orbax.checkpoint as ocp
 
 from agra_jax.config.errors import ConfigError
 from agra_jax.data.config import DataConfig, DataError, SourceConfig
 from agra_jax.data.normalize import Normalizer, load_stats
 from agra_jax.data.sources.base import Source
+from agra_jax.data.sources.egodex import EgoDexSource
+from agra_jax.data.sources.lerobot import LeRobotSource
+from agra_jax.data.sources.rlds import RLDSSource
 from agra_jax.data.windows import WindowSpec, augment, make_window, window_index
 
 log = logging.getLogger(__name__)
@@ -49,15 +53,12 @@ log = logging.getLogger(__name__)
 def open_source(cfg: SourceConfig) -> Source:
     """Dispatch on ``cfg.format`` to the reader."""
     if cfg.format == "lerobot":
-        from agra_jax.data.sources.lerobot import LeRobotSource
 
         return LeRobotSource(cfg)
     if cfg.format == "egodex":
-        from agra_jax.data.sources.egodex import EgoDexSource
 
         return EgoDexSource(cfg)
     if cfg.format == "rlds":
-        from agra_jax.data.sources.rlds import RLDSSource
 
         return RLDSSource(cfg)
     raise ConfigError(f"SourceConfig.format: unknown {cfg.format!r}")
@@ -225,7 +226,6 @@ def restore_iterator_state(it: grain.DatasetIterator, state: str) -> None:
 def save_iterator_state(checkpoint_dir: str, step: int, it: grain.DatasetIterator) -> None:
     """Orbax: one ``CheckpointManager`` item ``data_iter`` through grain's handler (the training issue
     adds the same ``grain.checkpoint.CheckpointSave(it)`` to its ``args.Composite``)."""
-    import orbax.checkpoint as ocp
 
     with ocp.CheckpointManager(checkpoint_dir, item_names=("data_iter",)) as mngr:
         mngr.save(step, args=ocp.args.Composite(data_iter=grain.checkpoint.CheckpointSave(it)))
@@ -233,7 +233,6 @@ def save_iterator_state(checkpoint_dir: str, step: int, it: grain.DatasetIterato
 
 
 def load_iterator_state(checkpoint_dir: str, step: int, it: grain.DatasetIterator) -> None:
-    import orbax.checkpoint as ocp
 
     with ocp.CheckpointManager(checkpoint_dir, item_names=("data_iter",)) as mngr:
         mngr.restore(step, args=ocp.args.Composite(data_iter=grain.checkpoint.CheckpointRestore(it)))

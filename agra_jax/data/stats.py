@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 
 import numpy as np
+from absl import flags
 
 from agra_jax.config.errors import ConfigError
 from agra_jax.config.loader import define_config
@@ -36,7 +37,6 @@ def mixture_stats(data_config) -> dict[str, dict]:
 
 
 def main(argv) -> None:
-    from absl import flags
 
     f = flags.FLAGS
     if f.config is not None:
@@ -60,7 +60,6 @@ def main(argv) -> None:
 
 
 def _define_flags() -> None:
-    from absl import flags
 
     define_config(help_string="training config file (uses its data block)")
     flags.DEFINE_string("out", "", "output JSON (default: data.stats_path)")

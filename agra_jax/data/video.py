@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import av
 import numpy as np
+from PIL import Image
 
 from agra_jax.data.config import DataError
 
@@ -73,7 +74,6 @@ def resize(frames: np.ndarray, size: tuple[int, int], mode: str = "stretch") -> 
     ``stretch``: ignore the aspect ratio; ``crop``: centre-crop to the target aspect, then resize;
     ``pad``: resize to fit inside, then pad with black (letterbox).
     """
-    from PIL import Image
 
     H, W = size
     T, h, w, _ = frames.shape

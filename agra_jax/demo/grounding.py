@@ -21,6 +21,7 @@ import json
 import numpy as np
 
 from agra_jax.diagnostics.forward import Passes
+from agra_jax.policy import load_policy
 from agra_jax.toyworld.env import ToyWorldEnv
 from agra_jax.toyworld.world import video_token_cell
 
@@ -106,7 +107,6 @@ def main() -> None:
     p.add_argument("--train_scenes", type=int, default=400)
     p.add_argument("--test_scenes", type=int, default=150)
     args = p.parse_args()
-    from agra_jax.policy import load_policy
 
     report = probe(load_policy(args.checkpoint), args.train_scenes, args.test_scenes)
     print(json.dumps(report))

@@ -12,11 +12,16 @@ import logging
 import os
 import time
 
+import jax
 import numpy as np
 
+from agra_jax.data.normalize import save_stats
+from agra_jax.data.stats import mixture_stats
 from agra_jax.demo.reliance import image_reliance
+from agra_jax.policy import load_policy
 from agra_jax.toyworld.env import rollout, save_rollout_grid
 from agra_jax.toyworld.lerobot_writer import write_dataset
+from agra_jax.training.multihost import barrier
 
 log = logging.getLogger("agra_jax.toyworld")
 
@@ -27,7 +32,6 @@ def dataset_dir(workdir: str, split: str) -> str:
 
 def prepare_toyworld_data(config, workdir: str) -> None:
     """Write the toy-world dataset and ``stats.json`` into ``workdir`` unless they are there already."""
-    import jax
 
     t = config.toyworld
     h, w = config.data.image_size
@@ -39,14 +43,11 @@ def prepare_toyworld_data(config, workdir: str) -> None:
         log.info("wrote %d toy-world episodes to %s in %.1fs", t.episodes, root, time.time() - t0)
     stats_path = config.data.stats_path.replace("{workdir}", workdir)
     if jax.process_index() == 0 and not os.path.exists(stats_path):
-        from agra_jax.data.normalize import save_stats
-        from agra_jax.data.stats import mixture_stats
 
         data = config.data.to_dict()
         data["stats_path"] = ""
         data["sources"] = [dict(s, path=s["path"].replace("{workdir}", workdir)) for s in data["sources"]]
         save_stats(stats_path, mixture_stats(data))
-    from agra_jax.training.multihost import barrier
 
     barrier("toyworld data ready")
 
@@ -80,7 +81,6 @@ def evaluate(
 ) -> dict:
     """Closed-loop success per split and :func:`image_reliance` on the same scenes; writes ``eval.json``
     and one PNG grid per split into ``out_dir``."""
-    from agra_jax.policy import load_policy
 
     policy = load_policy(checkpoint)
     h, w = policy.image_size

@@ -34,10 +34,22 @@ import sys
 import time
 from collections.abc import Callable
 
+import jax
 import numpy as np
+from absl import logging as absl_logging
 
 from agra_jax.demo import table1_report
+from agra_jax.demo.recipe import evaluate, prepare_toyworld_data
 from agra_jax.demo.table1_report import ARMS, SPLITS
+from agra_jax.diagnostics import attention, intervene, text_attention
+from agra_jax.diagnostics.data import batch_observation, load_samples
+from agra_jax.diagnostics.forward import Passes
+from agra_jax.diagnostics.metrics import linear_cka
+from agra_jax.models.wam_config import variant
+from agra_jax.policy import load_policy
+from agra_jax.toyworld.lerobot_writer import write_dataset
+from agra_jax.training.loop import train
+from agra_jax.training.task import build_task
 
 log = logging.getLogger("agra_jax.table1")
 
@@ -211,8 +223,6 @@ def latest_step(run_dir: str) -> int:
 # ------------------------------------------------------------------------------------------------ heavy steps
 def prepare_data(config_path: str, workdir: str, p: Protocol) -> dict:
     """The training set + stats (``DIR/data/toyworld_id``, ``DIR/stats.json``) and the diagnostic scenes."""
-    from agra_jax.demo.recipe import prepare_toyworld_data
-    from agra_jax.toyworld.lerobot_writer import write_dataset
 
     config = load_config(config_path, "wam")
     _set(config, {"toyworld.episodes": p.train_episodes, "toyworld.data_seed": 0})
@@ -225,8 +235,6 @@ def prepare_data(config_path: str, workdir: str, p: Protocol) -> dict:
 
 def train_slice(config_path: str, workdir: str, variant: str, run: str, overrides: dict, stop_after: int) -> dict:
     """Train run ``run`` (``DIR/runs/<run>``, sharing ``DIR/data`` and ``DIR/stats.json``) to ``stop_after``."""
-    from agra_jax.training.loop import train
-    from agra_jax.training.task import build_task
 
     run_dir = os.path.join(workdir, "runs", run)
     os.makedirs(run_dir, exist_ok=True)
@@ -273,9 +281,6 @@ def step_dir(workdir: str, run: str, step: int) -> str:
 
 @functools.lru_cache(maxsize=2)  # the stage-1 checkpoint (every CKA) and the run's latest: one policy load each
 def _passes_and_samples(checkpoint: str, diag: str, p: Protocol):
-    from agra_jax.diagnostics.data import load_samples
-    from agra_jax.diagnostics.forward import Passes
-    from agra_jax.policy import load_policy
 
     passes = Passes(load_policy(checkpoint))
     return passes, load_samples(passes.policy, checkpoint, data=diag, num=p.diag_samples, seed=0)
@@ -283,7 +288,6 @@ def _passes_and_samples(checkpoint: str, diag: str, p: Protocol):
 
 def aligned_layer(passes) -> int:
     """The paper's layer 8 on this video DiT (``agra_l8``'s aligned layer on the configured preset)."""
-    from agra_jax.models.wam_config import variant
 
     return variant("agra_l8", passes.policy.config.model.preset).agra_layers[0]
 
@@ -291,7 +295,6 @@ def aligned_layer(passes) -> int:
 def layer_features(checkpoint: str, diag: str, p: Protocol) -> tuple[int, np.ndarray]:
     """``(layer, [samples, T', gh, gw, D])``: the paper's layer 8 in the sigma = 1 pass (the head's input pass) on
     the diagnostic samples, seeded video noise (the same for every checkpoint)."""
-    from agra_jax.diagnostics.data import batch_observation
 
     passes, samples = _passes_and_samples(checkpoint, diag, p)
     layer = aligned_layer(passes)
@@ -304,7 +307,6 @@ def layer_features(checkpoint: str, diag: str, p: Protocol) -> tuple[int, np.nda
 def measure_cka(checkpoint: str, stage1: str, diag: str, p: Protocol) -> dict:
     """Linear CKA of the paper's layer 8 between ``checkpoint`` and the stage-1 checkpoint: over every token of the
     sigma = 1 pass (what the bridge reads) and over the observed frame's tokens alone."""
-    from agra_jax.diagnostics.metrics import linear_cka
 
     layer, ours = layer_features(checkpoint, diag, p)
     _, ref = layer_features(stage1, diag, p)
@@ -319,7 +321,6 @@ def measure_cka(checkpoint: str, stage1: str, diag: str, p: Protocol) -> dict:
 
 def measure_diagnostics(checkpoint: str, diag: str, out: str, p: Protocol, which: str) -> dict:
     """``analyze attention`` / ``intervene`` / ``text-attention`` of ``checkpoint`` on the diagnostic samples."""
-    from agra_jax.diagnostics import attention, intervene, text_attention
 
     passes, samples = _passes_and_samples(checkpoint, diag, p)
     if which == "attention":
@@ -334,7 +335,6 @@ def measure_diagnostics(checkpoint: str, diag: str, out: str, p: Protocol, which
 
 
 def measure_closed_loop(checkpoint: str, out: str, p: Protocol) -> dict:
-    from agra_jax.demo.recipe import evaluate
 
     return evaluate(checkpoint, list(SPLITS), p.eval_episodes, out, seed=p.eval_seed)
 
@@ -384,10 +384,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("agra_jax").setLevel(logging.INFO)  # orbax's INFO lines (absl, std logger) stay quiet
-    from absl import logging as absl_logging
 
     absl_logging.set_verbosity(absl_logging.WARNING)
-    import jax
 
     jax.config.update("jax_compilation_cache_dir", os.path.expanduser("~/.cache/agra_jax/xla"))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)

@@ -25,6 +25,8 @@ from agra_jax.data.pipeline import open_source
 from agra_jax.data.video import resize
 from agra_jax.models.agra_targets import latent_frame_indices
 from agra_jax.models.layers import nearest_resize_indices
+from agra_jax.toyworld.lerobot_writer import read_ground_truth, read_scenes
+from agra_jax.toyworld.world import INSTANCE_CONTAINER0, INSTANCE_OBJECT0
 
 
 @dataclasses.dataclass
@@ -122,8 +124,6 @@ def load_samples(
     policy, step_dir: str, *, data: str | None = None, num: int = 4, seed: int = 0, masks: str | None = None
 ) -> list[Sample]:
     """``num`` seeded window starts of the dataset (distinct episodes first), with masks when available."""
-    from agra_jax.toyworld.lerobot_writer import read_ground_truth, read_scenes
-    from agra_jax.toyworld.world import INSTANCE_CONTAINER0, INSTANCE_OBJECT0
 
     cfg, emb = source_config(policy, step_dir, data)
     source = open_source(cfg)

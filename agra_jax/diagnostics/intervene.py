@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from agra_jax.diagnostics import metrics
-from agra_jax.diagnostics.data import Sample
+from agra_jax.diagnostics.data import Sample, batch_observation
 from agra_jax.diagnostics.forward import Passes
 from agra_jax.diagnostics.render import heat, overlay, save_grid, upsample, write_json
 
@@ -135,7 +135,6 @@ def run(
     mask_threshold: float = 0.0,
     chunk: int = 32,
 ) -> dict:
-    from agra_jax.diagnostics.data import batch_observation
 
     bad = [k for k in kinds if k not in KINDS]
     if bad:

@@ -15,16 +15,18 @@ import os
 import jax.numpy as jnp
 import numpy as np
 
+from agra_jax.data.segmentation import segmentation_targets
 from agra_jax.diagnostics import metrics
 from agra_jax.diagnostics.data import Sample, batch_observation
 from agra_jax.diagnostics.forward import Passes
 from agra_jax.diagnostics.render import save_grid, upsample, write_json
+from agra_jax.models.agra_targets import build_agra_targets
+from agra_jax.training.frozen import target_params
+from agra_jax.training.targets import TargetSpec
 
 
 def target_features(passes: Passes, samples: list[Sample]) -> tuple[str, np.ndarray]:
     """``(kind, [B, gh, gw, D])``: the checkpoint's AGRA target on each sample's observed frame."""
-    from agra_jax.data.segmentation import segmentation_targets
-    from agra_jax.training.targets import TargetSpec
 
     policy = passes.policy
     spec = TargetSpec.from_config(policy.config.target, policy.cfg)
@@ -34,8 +36,6 @@ def target_features(passes: Passes, samples: list[Sample]) -> tuple[str, np.ndar
             raise ValueError("target.kind='segmentation' needs the toy world's class maps (a toy-world --data)")
         classes = jnp.asarray(np.stack([s.class_maps[:1] for s in samples]))
         return spec.kind, np.asarray(segmentation_targets(classes, spec.dim, grid))[:, 0]
-    from agra_jax.models.agra_targets import build_agra_targets
-    from agra_jax.training.frozen import target_params
 
     params = target_params(policy.config, spec)
     video = jnp.asarray(np.stack([s.image for s in samples])[:, None])

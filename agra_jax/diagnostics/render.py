@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
 import numpy as np
 from PIL import Image, ImageDraw
+
+from agra_jax.toyworld.lerobot_writer import encode_video
 
 # A perceptually ordered dark-blue -> red -> yellow -> white ramp (inferno-like), 6 anchors.
 _ANCHORS = np.asarray(
@@ -75,7 +78,6 @@ def save_grid(path: str | Path, rows: list[list[np.ndarray]], col_titles: list[s
 
 def save_mp4(path: str | Path, frames: np.ndarray, fps: int = 4) -> Path:
     """uint8 ``[T, H, W, 3]`` -> h264 mp4 (lossless yuv444p, PyAV), each frame shown ``1 / fps`` s."""
-    from agra_jax.toyworld.lerobot_writer import encode_video
 
     path = Path(path)
     frames = np.asarray(frames, np.uint8)
@@ -86,7 +88,6 @@ def save_mp4(path: str | Path, frames: np.ndarray, fps: int = 4) -> Path:
 
 
 def write_json(path: str, report: dict) -> str:
-    import json
 
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w") as fh:

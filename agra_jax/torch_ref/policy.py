@@ -23,7 +23,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from agra_jax.convert import cosmos
 from agra_jax.convert.io import read_state_dict
+from agra_jax.convert.keymaps import flax_to_torch, torch_to_flax
 from agra_jax.data.hashed_text import hashed_text_table
 from agra_jax.models.wam_config import WAMConfig
 from agra_jax.policy import EmbodimentAssets, Policy
@@ -41,7 +43,7 @@ def ensure_cosmos_resize() -> None:
     For a float ``[B, 1, H, W]`` tensor that call is exactly ``F.interpolate(mode="nearest")``, which this
     namespace provides. A real torchvision, when importable, is left in place.
     """
-    from diffusers.models.transformers import transformer_cosmos
+    from diffusers.models.transformers import transformer_cosmos  # optional: the PyTorch reference
 
     if getattr(transformer_cosmos, "transforms", None) is not None:
         return
@@ -63,8 +65,6 @@ def _require(path: str, what: str) -> str:
 
 def _video_state(video_dir: str, cfg: WAMConfig, video_format: str) -> dict[str, np.ndarray]:
     """The video DiT tensors under diffusers names (NVIDIA ``net.*`` files are mapped by the Cosmos tables)."""
-    from agra_jax.convert import cosmos
-    from agra_jax.convert.keymaps import flax_to_torch, torch_to_flax
 
     state = read_state_dict(video_dir, weights_name="diffusion_pytorch_model")
     if cosmos.detect_format(state) == "nvidia":
@@ -161,7 +161,7 @@ class TorchPolicy:
 
 def load_policy(path: str, *, device: str = "cpu") -> TorchPolicy:
     """Load a ``to-torch`` directory (``path`` or its ``policy/`` subdirectory) strictly, fp32 compute."""
-    from diffusers import AutoencoderKLWan
+    from diffusers import AutoencoderKLWan  # optional: the PyTorch reference
 
     path = os.path.abspath(path)
     if os.path.basename(path) == "policy" and not os.path.isdir(os.path.join(path, "policy")):

@@ -87,7 +87,7 @@ class Checkpointer:
         data_iterator: Any = None,
         force: bool = False,
     ) -> bool:
-        import grain
+        import grain  # heavy: only when a data iterator is checkpointed
 
         items = {
             "state": ocp.args.StandardSave(state),
@@ -101,7 +101,7 @@ class Checkpointer:
 
     def restore(self, step: int | None, abstract_state: Any, *, data_iterator: Any = None) -> tuple[Any, dict]:
         """Restore ``state`` onto the shardings of ``abstract_state``; restores the iterator in place."""
-        import grain
+        import grain  # heavy: only when a data iterator is checkpointed
 
         step = self.latest_step() if step is None else step
         if step is None:

@@ -21,6 +21,7 @@ from agra_jax.data.text import load_text_table
 from agra_jax.models import vae as vae_lib
 from agra_jax.models.target_encoders import abstract_params as target_abstract_params
 from agra_jax.models.target_encoders import init_target_encoder
+from agra_jax.training.checkpoints import restore_params
 from agra_jax.training.mesh import unbox
 from agra_jax.training.weights import load_checked
 
@@ -102,7 +103,6 @@ def load_initial_params(task, state):
     config = task.config
     from_checkpoint: dict[str, Any] = {}
     if config.init.checkpoint:
-        from agra_jax.training.checkpoints import restore_params
 
         params, saved, _ = restore_params(config.init.checkpoint)
         from_checkpoint = {group: params[group] for group in state.params if group in params}

@@ -59,7 +59,7 @@ class MetricWriter:
         if self.enabled:
             os.makedirs(workdir, exist_ok=True)
             if tensorboard:
-                from tensorboardX import SummaryWriter
+                from tensorboardX import SummaryWriter  # heavy: only when TensorBoard is on
 
                 self._tb = SummaryWriter(os.path.join(workdir, "tensorboard"))
 

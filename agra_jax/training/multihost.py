@@ -36,6 +36,9 @@ import traceback
 
 import jax
 import numpy as np
+from absl import flags
+from jax._src import distributed
+from jax.experimental import multihost_utils
 
 log = logging.getLogger("agra_jax.multihost")
 
@@ -95,7 +98,6 @@ def _heartbeat_kwargs() -> dict[str, int]:
 def _orbax_uses_coordination_barriers() -> None:
     """Orbax syncs processes with a device collective by default (on CPU: gloo, 30 s context set-up);
     its absl flag switches it to the coordination service's barrier, which waits for slow peers."""
-    from absl import flags
     from orbax.checkpoint._src.multihost import multihost as _  # noqa: F401  (defines the flag)
 
     if "experimental_orbax_use_distributed_barrier" in flags.FLAGS:
@@ -120,7 +122,6 @@ def activity() -> str:
 
 
 def _client():
-    from jax._src import distributed
 
     return distributed.global_state.client
 
@@ -139,7 +140,6 @@ def barrier(name: str, timeout_s: float = 1800.0, *, during: str | None = None) 
     set_activity(f"barrier {name!r}" + (f" in {during}" if during else ""))
     client = _client()
     if client is None:  # initialised by another runtime (e.g. a TPU slice): fall back to a device collective
-        from jax.experimental import multihost_utils
 
         multihost_utils.sync_global_devices(name)
         return
@@ -167,7 +167,6 @@ def any_process_flagged(reason: str | None, check: int, timeout_s: float | None 
     timeout_s = step_timeout_s() if timeout_s is None else timeout_s
     client = _client()
     if client is None:  # another runtime: a device all-gather of the flags
-        from jax.experimental import multihost_utils
 
         flags = np.asarray(multihost_utils.process_allgather(np.asarray([reason is not None], np.int32))).ravel()
         hit = np.flatnonzero(flags)

@@ -18,11 +18,16 @@ import jax.numpy as jnp
 
 from agra_jax.config.errors import ConfigError
 from agra_jax.config.typed import data_config_from, wam_config_from
+from agra_jax.data.normalize import load_stats
+from agra_jax.data.pipeline import make_train_iterator, open_mixture
+from agra_jax.data.segmentation import segmentation_targets
 from agra_jax.models import vae as vae_lib
 from agra_jax.models.agra_targets import build_agra_targets, latent_frame_indices
 from agra_jax.models.wam import WorldActionModel, _dummy_inputs, compute_loss
 from agra_jax.training import flops as flops_lib
+from agra_jax.training.checkpoints import ASSETS_FORMAT
 from agra_jax.training.fingerprints import run_fingerprints
+from agra_jax.training.frozen import init_frozen, load_initial_params
 from agra_jax.training.inputs import check_inputs
 from agra_jax.training.optim import trainable_groups
 from agra_jax.training.targets import TargetSpec
@@ -62,9 +67,6 @@ class WAMTask:
 
     def _policy_assets(self) -> dict:
         """What inference needs besides weights: vocabulary, shapes and per-embodiment normalisation."""
-        from agra_jax.data.normalize import load_stats
-        from agra_jax.data.pipeline import open_mixture
-        from agra_jax.training.checkpoints import ASSETS_FORMAT
 
         mix = open_mixture(self.data_config)
         embodiments = []
@@ -135,12 +137,10 @@ class WAMTask:
         return self.model.init(rng, *_dummy_inputs(self.cfg, grid, 4))["params"]
 
     def init_frozen(self) -> dict:
-        from agra_jax.training.frozen import init_frozen
 
         return init_frozen(self)
 
     def load_initial_params(self, state):
-        from agra_jax.training.frozen import load_initial_params
 
         return load_initial_params(self, state)
 
@@ -169,7 +169,6 @@ class WAMTask:
             if self.target.kind == "segmentation":
                 # imported here: the toy world's class maps import agra_jax.toyworld (PIL, PyAV), which the
                 # benchmarks of other targets must not need
-                from agra_jax.data.segmentation import segmentation_targets
 
                 inputs["agra_target"] = segmentation_targets(
                     batch["target_classes"], self.target.dim, grid, self.target.instructed_weight
@@ -186,7 +185,6 @@ class WAMTask:
 
     # ---------------------------------------------------------------- data
     def data_iterator(self, local_batch: int, process_index: int, process_count: int):
-        from agra_jax.data.pipeline import make_train_iterator
 
         it = make_train_iterator(
             self.data_config,

@@ -18,6 +18,8 @@ import jax
 import numpy as np
 
 from agra_jax.config.errors import ConfigError
+from agra_jax.convert import load_torch
+from agra_jax.convert.jax_params import is_converted, load_converted
 from agra_jax.training.mesh import unbox
 
 # Fields that do not change the parameter tree (compute choices, input resolution): ignored when matching configs.
@@ -48,8 +50,6 @@ def _holds(path: str) -> str:
 def load_weights(kind: str, path: str, field: str, **overrides: Any) -> tuple[dict, Any]:
     """``(config dict, params)`` of the weights at ``path``; ``overrides`` go to the PyTorch loader
     (``param_dtype="float32"`` keeps the file's values exact; the caller casts to the run's dtype)."""
-    from agra_jax.convert import load_torch
-    from agra_jax.convert.jax_params import is_converted, load_converted
 
     try:
         if is_converted(path):

@@ -61,7 +61,7 @@ class EgoDexSource(Source):
     """All ``*.hdf5`` files under ``cfg.path`` (recursively) that have a sibling ``.mp4``."""
 
     def __init__(self, cfg: SourceConfig):
-        import h5py
+        import h5py  # heavy: only for EgoDex
 
         self.name, self.root = cfg.name, cfg.path
         self.fps, self.state_dim, self.action_dim = EGODEX_FPS, ACTION_DIM, ACTION_DIM
@@ -107,7 +107,7 @@ class EgoDexSource(Source):
         return sorted(set(self._text))
 
     def _read_low_dim(self, pos: int) -> LowDim:
-        import h5py
+        import h5py  # heavy: only for EgoDex
 
         where = self.describe(pos)
         names = ["camera"] + [f"{s}{j}" for s in ("left", "right") for j in HAND_JOINTS]

@@ -17,6 +17,7 @@ import io
 import os
 
 import numpy as np
+from PIL import Image
 
 from agra_jax.data.config import DataError, SourceConfig
 from agra_jax.data.sources.base import LowDim, Source, check_array
@@ -90,7 +91,7 @@ class RLDSSource(Source):
         return f"RLDS {self.name} ({self.path})"
 
     def _builder(self):
-        import tensorflow_datasets as tfds
+        import tensorflow_datasets as tfds  # heavy: only for RLDS
 
         try:
             if os.path.isdir(self.path):
@@ -100,7 +101,7 @@ class RLDSSource(Source):
             raise DataError(f"{self.where}: cannot open tfds dataset: {err}") from err
 
     def _decoders(self):
-        import tensorflow_datasets as tfds
+        import tensorflow_datasets as tfds  # heavy: only for RLDS
 
         return {"steps": {"observation": {self.image_key: tfds.decode.SkipDecoding()}}}
 
@@ -164,7 +165,6 @@ class RLDSSource(Source):
         return images
 
     def frames(self, pos: int, frame_idx: np.ndarray) -> np.ndarray:
-        from PIL import Image
 
         images = self._encoded_images(pos)
         if len(images) != self.length(pos):
