@@ -1,7 +1,12 @@
 """Helpers the tests share (importable as ``tests.helpers``); fixtures live in ``tests/conftest.py``."""
 
+import fcntl
 import functools
+import json
+import os
 import pathlib
+import shutil
+from collections.abc import Callable
 
 import numpy as np
 
@@ -85,3 +90,24 @@ def _cached_policy(step_dir: str):
 def demo_policy(checkpoint: str):
     """``load_policy`` with a per-session cache keyed by the resolved step directory (it compiles the VAE init)."""
     return _cached_policy(resolve_checkpoint(checkpoint))
+
+
+def once_per_run(tmp_path_factory, name: str, build: Callable[[str], object]):
+    """``build(directory)``'s JSON-able result, built once per test run into ``directory`` by whichever xdist worker
+    asks first; the others wait for it (a file lock) and read the same result. A failed build leaves nothing: the
+    next test to ask builds again (and fails the same way, in its own report)."""
+    root = tmp_path_factory.getbasetemp()
+    root = root.parent if os.environ.get("PYTEST_XDIST_WORKER") else root
+    out, result = root / name, root / f"{name}.json"
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not result.exists():
+            shutil.rmtree(out, ignore_errors=True)
+            out.mkdir()
+            try:
+                value = build(str(out))
+            except BaseException:
+                shutil.rmtree(out, ignore_errors=True)
+                raise
+            result.write_text(json.dumps(value))
+    return json.loads(result.read_text())

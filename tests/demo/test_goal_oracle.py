@@ -67,8 +67,12 @@ def test_entity_tokens_type_and_place_every_entity():
     assert not entity_tokens(obs, "goal", 64).any()
 
 
-def test_entities_mode_trains_and_rolls_out():
-    args = parser().parse_args(["--state=entities", "--episodes=2", "--steps=30", "--eval_episodes=1", "--execute=16"])
+def test_entities_mode_with_noise_repeats_trains_and_rolls_out():
+    """``--state=entities`` and ``--repeats=3`` (several noise draws per sample), in one run."""
+    args = parser().parse_args(
+        ["--state=entities", "--episodes=2", "--steps=30", "--eval_episodes=1", "--execute=16", "--repeats=3"]
+    )
+    assert args.repeats == 3
     result, losses = run(args)
     assert np.isfinite(losses).all() and np.mean(losses[-10:]) < np.mean(losses[:10])
     assert len(result.success) == 1
@@ -100,10 +104,3 @@ def test_oracle_defaults_follow_the_demo_recipe():
     )
     assert args.lr == config.optim.action_lr and args.repeats == config.model.action_noise_repeats
     assert args.execute == config.toyworld.execute_steps and args.eval_seed == config.toyworld.eval_seed
-
-
-def test_noise_repeats_train_the_head():
-    args = parser().parse_args(["--episodes=2", "--steps=30", "--eval_episodes=1", "--execute=16", "--repeats=3"])
-    result, losses = run(args)
-    assert np.isfinite(losses).all() and np.mean(losses[-10:]) < np.mean(losses[:10])
-    assert len(result.success) == 1

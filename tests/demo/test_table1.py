@@ -103,12 +103,10 @@ def test_an_interrupted_piece_leaves_no_file(tmp_path):
 
 def test_a_slice_already_trained_is_not_retrained(monkeypatch, tmp_path):
     """A killed protocol whose slice checkpointed before its JSON was written: the rerun records it, trains nothing."""
-    import agra_jax.training.loop as loop
-
     run = tmp_path / "runs" / "wam_s0"
     (run / "checkpoints" / "2").mkdir(parents=True)
     (run / "metrics.jsonl").write_text(json.dumps({"step": 2, "loss": 0.5}) + "\n")
-    monkeypatch.setattr(loop, "train", lambda *a: pytest.fail("retrained a finished slice"))
+    monkeypatch.setattr(table1, "train", lambda *a: pytest.fail("retrained a finished slice"))
     rec = table1.train_slice("configs/demo.py", str(tmp_path), "wam", "wam_s0", {"train.seed": 0}, 2)
     assert rec["metrics"]["loss"] == 0.5 and "--config.train.stop_after=2" in rec["command"]
     assert os.path.islink(run / "data") and os.path.islink(run / "stats.json")

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import pathlib
 import re
 import shlex
 import socket
@@ -21,7 +22,7 @@ import pytest
 
 from agra_jax.data.synthetic import TASKS
 from tests.e2e import cli
-from tests.helpers import REPO, rel_err
+from tests.helpers import REPO, once_per_run, rel_err
 
 
 def readme_commands(text: str) -> list[list[str]]:
@@ -148,10 +149,13 @@ def _tiny(match: re.Match) -> str:
     return f"{base}:{arg},scale=tiny" if arg else f"{base}:scale=tiny"
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def places(miniature, tmp_path_factory) -> dict:
-    """Placeholder -> path for every context, plus the values the extra arguments use."""
-    root = tmp_path_factory.mktemp("readme")
+    """Placeholder -> path for every context, plus the values the extra arguments use (once per test run)."""
+    return once_per_run(tmp_path_factory, "readme", lambda root: _places(miniature, pathlib.Path(root)))
+
+
+def _places(miniature: dict[str, str], root: pathlib.Path) -> dict:
     instructions = root / "instructions.json"  # a user's list of the data's instructions
     instructions.write_text(json.dumps(TASKS))
     common = {p: miniature[k] for p, k in WEIGHTS.items()} | {"/data/instructions.json": str(instructions)}
@@ -174,19 +178,28 @@ def run_key(key: str, places: dict, out_dir: str) -> str:
     return output
 
 
-@pytest.fixture(scope="module")
-def toy_workdir(places):
-    """The README's demo command, bounded: the toy-world WORKDIR of the demo tools."""
-    run_key(TOY_PRODUCER, places, os.path.join(places["root"], "unused"))
-    return places["toy"]
+@pytest.fixture(scope="session")
+def toy_workdir(places, tmp_path_factory):
+    """The README's demo command, bounded: the toy-world WORKDIR of the demo tools (once per test run)."""
+
+    def produce(unused: str) -> str:
+        run_key(TOY_PRODUCER, places, unused)
+        return places["toy"]
+
+    return once_per_run(tmp_path_factory, "readme_toy", produce)
 
 
-@pytest.fixture(scope="module")
-def real_workdir(places):
-    """The README's stats, embed_text and real training commands, in that order: the real path's WORKDIR."""
-    for key in REAL_PRODUCERS:
-        run_key(key, places, os.path.join(places["root"], "unused"))
-    return places["real"]
+@pytest.fixture(scope="session")
+def real_workdir(places, tmp_path_factory):
+    """The README's stats, embed_text and real training commands, in that order: the real path's WORKDIR (once
+    per test run)."""
+
+    def produce(unused: str) -> str:
+        for key in REAL_PRODUCERS:
+            run_key(key, places, unused)
+        return places["real"]
+
+    return once_per_run(tmp_path_factory, "readme_real", produce)
 
 
 @pytest.mark.parametrize("key", [TOY_PRODUCER, *REAL_PRODUCERS])

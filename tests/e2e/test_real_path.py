@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import json
 import os
+import pathlib
 
 import numpy as np
 import pytest
 
 from tests.e2e import cli
 from tests.e2e.layouts import LEROBOT_VIDEO
-from tests.helpers import rel_err
+from tests.helpers import once_per_run, rel_err
 
 CONFIG = "configs/sim.py:scale=tiny"
 STEPS = 3  # per stage (the config's own tiny count is 4; one fewer keeps the test inside its budget)
@@ -44,10 +45,13 @@ def sources_json(m: dict[str, str]) -> str:
     )
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def prepared(miniature, tmp_path_factory):
-    """stats, text cache and the three ``to-jax`` directories, each by its command line."""
-    work = tmp_path_factory.mktemp("real_path")
+    """stats, text cache and the three ``to-jax`` directories, each by its command line (once per test run)."""
+    return once_per_run(tmp_path_factory, "real_path", lambda work: _prepare(miniature, pathlib.Path(work)))
+
+
+def _prepare(miniature: dict[str, str], work: pathlib.Path) -> dict[str, str]:
     data = f"--config.data.sources={sources_json(miniature)}"
     out = {"work": str(work), "stats": str(work / "stats.json"), "text": str(work / "text"), "data": data}
     stats = cli.start(
@@ -102,10 +106,15 @@ def _stage_args(prepared, weights: dict[str, str], workdir: str, stage: str, pre
     return args + ([f"--config.init.checkpoint={previous}/checkpoints/{STEPS}"] if previous else [])
 
 
-@pytest.fixture(scope="module")
-def trained(miniature, prepared):
-    """Both chains of three stages: ``{source: {stage: workdir}}``. Staggered by one stage on the two cores, so
-    the ``to-jax`` chain's stage compiles nothing new (the persistent cache holds what the other chain compiled)."""
+@pytest.fixture(scope="session")
+def trained(miniature, prepared, tmp_path_factory):
+    """Both chains of three stages: ``{source: {stage: workdir}}`` (once per test run). Staggered by one stage on
+    the two cores, so the ``to-jax`` chain's stage compiles nothing new (the persistent cache holds what the other
+    chain compiled)."""
+    return once_per_run(tmp_path_factory, "real_path_trained", lambda _: _train_chains(miniature, prepared))
+
+
+def _train_chains(miniature: dict[str, str], prepared: dict[str, str]) -> dict[str, dict[str, str]]:
     weights = {
         "torch": {k: miniature[k] for k in ("cosmos", "wan_vae", "dinov2")},
         "jax": {k: prepared[f"jax_{k}"] for k in ("cosmos", "wan_vae", "dinov2")},
@@ -185,14 +194,14 @@ def _leaves(tree) -> list:
     return jax.tree_util.tree_leaves(tree)
 
 
-@pytest.fixture(scope="module")
-def exported(trained, prepared):
-    out = os.path.join(prepared["work"], "export")
-    cli.run(
-        ["-m", "agra_jax.convert", "to-torch", f"--checkpoint={trained['torch']['head_finetune']}", f"--out={out}"],
-        f"{out}.log",
-    )
-    return out
+@pytest.fixture(scope="session")
+def exported(trained, tmp_path_factory):
+    def export(root: str) -> str:
+        checkpoint, out = trained["torch"]["head_finetune"], os.path.join(root, "policy")
+        cli.run(["-m", "agra_jax.convert", "to-torch", f"--checkpoint={checkpoint}", f"--out={out}"], f"{out}.log")
+        return out
+
+    return once_per_run(tmp_path_factory, "real_path_export", export)
 
 
 def _observation(policy) -> dict:

@@ -116,9 +116,7 @@ def test_intervene_command(passes, demo_checkpoint, tmp_path):
 
 def test_pca_command_cli(demo_checkpoint, tmp_path, monkeypatch):
     """Through the CLI entry point (its checkpoint loading is the cached policy's)."""
-    import agra_jax.policy
-
-    monkeypatch.setattr(agra_jax.policy, "load_policy", demo_policy)
+    monkeypatch.setattr(analyze, "load_policy", demo_policy)
     rep = analyze.main(["pca", f"--checkpoint={demo_checkpoint}", f"--out={tmp_path}", "--samples=2"])
     _check_png(tmp_path / "pca.png")
     on_disk = json.loads((tmp_path / "pca.json").read_text())

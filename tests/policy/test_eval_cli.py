@@ -9,9 +9,7 @@ from tests.helpers import demo_policy
 
 
 def test_offline_error_on_heldout_toyworld(demo_checkpoint, tmp_path, monkeypatch):
-    import agra_jax.policy
-
-    monkeypatch.setattr(agra_jax.policy, "load_policy", demo_policy)
+    monkeypatch.setattr(eval_cli, "load_policy", demo_policy)
     out = tmp_path / "eval"
     argv = [f"--checkpoint={demo_checkpoint}", f"--out={out}", "--episodes=1", "--window_stride=6", "--batch=4"]
     rep = eval_cli.main([*argv, "--closed_loop_episodes=0"])

@@ -1,12 +1,16 @@
-"""Multi-process runs end, on loopback (``launch/local.sh``, 2 processes x 4 fake CPU devices, the ``tiny``
-preset), in one shared sequence of runs on one workdir:
+"""Multi-process runs end, on loopback (``launch/local.sh``, 2 processes x 1 CPU device, FSDP across them, the
+``tiny`` preset), in one shared sequence of runs on one workdir:
 
 1. the README's multi-process demo command, evaluation included, exits 0 (the reference losses);
 2. SIGTERM to process 1 only: every process stops at the same step, checkpoints it once and exits 0;
 3. the same command again, then ``kill -9`` of process 1: process 0 exits non-zero within the README's bound,
    naming the step it was in; no process is left; the steps it ran equal the reference's;
-4. the same command in 1 process x 8 devices resumes the 2-process checkpoint (data position included) and
+4. the same command in 1 process x 2 devices resumes the 2-process checkpoint (data position included) and
    continues with the reference's losses.
+
+One device per process: XLA:CPU runs several fake devices' collectives out of order now and then, which gloo turns
+into an abort (docs/known_issues.md). A phase that fails with a stall or starved heartbeats (the same page) is run
+once more from its workdir as it was, and says so; a second failure, or any other, fails the test.
 """
 
 from __future__ import annotations
@@ -25,12 +29,12 @@ import pytest
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 NUM_STEPS = 5  # room after a SIGTERM stop at step 2 or 3 for a resumed step before the kill
-# The README's command (launch/local.sh 2 4 ... tiny, fsdp=4) shrunk to a test: fewer episodes, one split.
+# The README's command (launch/local.sh 2 1 ... tiny, fsdp=2) shrunk to a test: fewer episodes, one split.
 ARGS = (
     "--config=configs/demo.py",
     f"--config.train.num_steps={NUM_STEPS}",
-    "--config.mesh.data=2",
-    "--config.mesh.fsdp=4",
+    "--config.mesh.data=1",
+    "--config.mesh.fsdp=2",
     "--config.model.preset=tiny",
     "--config.init.video_dit=",
     "--config.init.allow_random=True",  # the tiny preset has no shipped weights
@@ -47,20 +51,24 @@ ARGS = (
 PEER_DEATH_BOUND_S = 120
 
 
-def _start(workdir: str, log_name: str, nproc: int) -> subprocess.Popen:
+def _start(workdir: str, log_name: str, nproc: int, heartbeat_s: int = 300) -> subprocess.Popen:
+    """``heartbeat_s``: launch/local.sh's heartbeat timeout. Its default (60 s) only where a peer is killed: in
+    CI a cold compile beside the other xdist worker once starved both processes' heartbeats for over 60 s
+    (2026-12-18), and the runs that must end normally have no dead peer to detect."""
     cache = os.path.abspath(os.environ["AGRA_TEST_XLA_CACHE"])
     args = [*ARGS, f"--workdir={workdir}", f"--config.train.compilation_cache={cache}"]
-    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHON=sys.executable)
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHON=sys.executable, AGRA_HEARTBEAT_TIMEOUT_S=str(heartbeat_s))
     if nproc > 1:
         env["XLA_FLAGS"] = ""  # launch/local.sh sets the device count and the timeouts
-        cmd = ["bash", "launch/local.sh", str(nproc), "4", *args]
+        cmd = ["bash", "launch/local.sh", str(nproc), "1", *args]
     else:
         timeouts = "--xla_cpu_collective_timeout_seconds=1800 --xla_cpu_collective_call_terminate_timeout_seconds=1800"
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count=8 {timeouts}"
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count=2 {timeouts}"
         cmd = [sys.executable, "-m", "agra_jax.train", *args]
     log = open(os.path.join(os.path.dirname(workdir), log_name), "w")  # a file: an unread pipe would block
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     proc.log_path = log.name
+    _STARTED.append(proc)
     return proc
 
 
@@ -141,27 +149,59 @@ def _finish(proc, timeout: float, what: str) -> int:
         raise AssertionError(f"{what}: still running after {timeout} s\n{_tail(proc)}") from None
 
 
-def _run_to_the_end(workdir: str, log_name: str, nproc: int, stall_s: int = 420) -> subprocess.Popen:
-    """A run to its end (exit 0), started once more from a copy of ``workdir`` if still going after ``stall_s``:
-    XLA:CPU's in-process collectives between fake devices deadlock now and then (docs/known_issues.md) where
-    a healthy run takes ~2 min on the 2-core VM, however loaded. A second stall fails the test."""
+class _Stalled(AssertionError):
+    """A run still going after its bound: XLA:CPU's fake-device collectives deadlocked (docs/known_issues.md)."""
+
+
+# XLA:CPU failures of a healthy run on fake CPU devices (docs/known_issues.md), as a process's log shows them.
+XLA_CPU_FAILURES = {"heartbeats starved": "stopped sending heartbeats"}  # the coordination service, cold compile
+_STARTED: list[subprocess.Popen] = []  # the runs of the current phase (``_start`` records them)
+
+
+def _xla_cpu_failure(err: AssertionError) -> str | None:
+    if isinstance(err, _Stalled):
+        return "stalled"
+    logs = "".join(_log(p) for p in _STARTED)
+    return next((name for name, sign in XLA_CPU_FAILURES.items() if sign in logs), None)
+
+
+def _phase(workdir: str, run):
+    """``run(prefix)`` (``prefix``: of its log names), once more from a copy of ``workdir`` as it was if the first
+    attempt fails with an XLA:CPU failure of :data:`XLA_CPU_FAILURES` or a stall; any other failure, or a second
+    one, fails the test. A healthy phase takes ~2 min on the 2-core VM, however loaded."""
     backup = f"{workdir}.before"
+    shutil.rmtree(backup, ignore_errors=True)
     if os.path.exists(workdir):
         shutil.copytree(workdir, backup)
     for attempt in range(2):
-        proc = _start(workdir, f"{attempt}.{log_name}", nproc)
+        _STARTED.clear()
         try:
-            code = proc.wait(timeout=stall_s)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-            shutil.rmtree(workdir)
+            return run(f"{attempt}.")
+        except AssertionError as err:
+            failure = _xla_cpu_failure(err)
+            for proc in _STARTED:
+                if proc.poll() is None:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                    proc.wait()
+            if failure is None or attempt == 1:
+                raise
+            print(f"{workdir}: XLA:CPU failure ({failure}, docs/known_issues.md): the phase once more")
+            shutil.rmtree(workdir, ignore_errors=True)
             if os.path.exists(backup):
                 shutil.copytree(backup, workdir)
-            continue
-        assert code == 0, _tail(proc)
-        return proc
-    pytest.fail(f"{workdir}: stalled twice ({stall_s} s each)\n{_tail(proc)}")
+
+
+def _run_to_the_end(workdir: str, log_name: str, nproc: int, stall_s: int = 420) -> subprocess.Popen:
+    """A run to its end (exit 0); :class:`_Stalled` if still going after ``stall_s``."""
+    proc = _start(workdir, log_name, nproc)
+    try:
+        code = proc.wait(timeout=stall_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        raise _Stalled(f"{workdir}: stalled ({stall_s} s)\n{_tail(proc)}") from None
+    assert code == 0, _tail(proc)
+    return proc
 
 
 @pytest.fixture
@@ -188,19 +228,22 @@ def test_multihost_runs_end_and_resume_exactly(tmp_path):
     ref, work = str(tmp_path / "ref"), str(tmp_path / "run")
 
     # 1. the README's command, evaluation included: every process exits 0
-    proc = _run_to_the_end(ref, "ref.log", 2)
+    proc = _phase(ref, lambda prefix: _run_to_the_end(ref, f"{prefix}ref.log", 2))
     _nothing_left(proc)
     reference = _losses(ref)
     assert sorted(reference) == list(range(1, NUM_STEPS + 1))
     assert json.load(open(os.path.join(ref, "eval", "eval.json")))["splits"]["id"]["success"] >= 0
 
     # 2. SIGTERM to process 1 alone: all agree on one step, checkpoint it and exit 0
-    proc = _start(work, "term.log", 2)
-    _wait_until(lambda: 1 in _losses(work), proc, 600, "step 1")
-    os.kill(_training_pid(proc, 1), signal.SIGTERM)
-    t0 = time.time()
-    assert _finish(proc, 300, "after SIGTERM to process 1") == 0, _tail(proc)
-    term_s = time.time() - t0
+    def sigterm_process_1(prefix: str):
+        proc = _start(work, f"{prefix}term.log", 2)
+        _wait_until(lambda: 1 in _losses(work), proc, 600, "step 1")
+        os.kill(_training_pid(proc, 1), signal.SIGTERM)
+        t0 = time.time()
+        assert _finish(proc, 300, "after SIGTERM to process 1") == 0, _tail(proc)
+        return proc, time.time() - t0
+
+    proc, term_s = _phase(work, sigterm_process_1)
     stopped = _steps(work)[-1]
     assert stopped < NUM_STEPS, "the run was not stopped"
     log = _log(proc)
@@ -211,8 +254,12 @@ def test_multihost_runs_end_and_resume_exactly(tmp_path):
     _nothing_left(proc)
 
     # 3. the same command; kill -9 of process 1 once it has run a step: process 0 fails fast, naming its step
-    proc = _start(work, "kill.log", 2)
-    _wait_until(lambda: max(_losses(work), default=0) > stopped, proc, 600, f"step {stopped + 1}")
+    def run_past_the_stop(prefix: str):
+        proc = _start(work, f"{prefix}kill.log", 2, heartbeat_s=60)  # the README's bound: the launcher's default
+        _wait_until(lambda: max(_losses(work), default=0) > stopped, proc, 600, f"step {stopped + 1}")
+        return proc
+
+    proc = _phase(work, run_past_the_stop)
     victim = _training_pid(proc, 1)
     os.kill(victim, signal.SIGKILL)
     t0 = time.time()
@@ -229,12 +276,12 @@ def test_multihost_runs_end_and_resume_exactly(tmp_path):
     resume_from = _steps(work)[-1]
     assert resume_from < NUM_STEPS, "process 1 was killed after the last step"
 
-    # 4. the same command in 1 process x 8 devices: the 2-process checkpoint restores, data position included
-    proc = _run_to_the_end(work, "one.log", 1)
+    # 4. the same command in 1 process x 2 devices: the 2-process checkpoint restores, data position included
+    proc = _phase(work, lambda prefix: _run_to_the_end(work, f"{prefix}one.log", 1))
     assert f"resumed from {work}/checkpoints/{resume_from}" in _log(proc)
     resumed = _losses(work)
     assert sorted(resumed) == list(range(1, NUM_STEPS + 1))
-    for step in range(resume_from + 1, NUM_STEPS + 1):  # 1 x 8 vs 2 x 4 devices: the same maths, rtol as elsewhere
+    for step in range(resume_from + 1, NUM_STEPS + 1):  # 1 x 2 vs 2 x 1 devices: the same maths, rtol as elsewhere
         np.testing.assert_allclose(resumed[step], reference[step], rtol=2e-5, err_msg=f"step {step}")
     print(
         f"SIGTERM to process 1 -> every process exited 0 in {term_s:.1f} s (stopped at step {stopped}); "

@@ -48,16 +48,17 @@ def test_earlier_stage_checkpoint_wins_over_the_base_video_weights(tmp_path, mon
     the video DiT), and base weights the checkpoint supersedes are not read."""
     import dataclasses
 
-    from agra_jax.training import checkpoints, frozen
+    from agra_jax.training import frozen
     from agra_jax.training.frozen import load_initial_params
 
     cfg = demo_config(stage="head_finetune")
     assert cfg.init.video_dit  # the demo's pretrained video DiT
     cfg.init.checkpoint = str(tmp_path / "stage2" / "600")
     task = build_demo_task(cfg, str(tmp_path))
-    params = mesh_lib.unbox(jax.jit(task.init_params)(jax.random.PRNGKey(0)))
-    stage2 = jax.tree_util.tree_map(lambda x: np.full(x.shape, 0.5, x.dtype), params)
-    monkeypatch.setattr(checkpoints, "restore_params", lambda path: (stage2, {}, {}))
+    shapes = mesh_lib.unbox(jax.eval_shape(task.init_params, jax.random.PRNGKey(0)))  # no init compiled
+    params = jax.tree_util.tree_map(lambda x: jax.device_put(np.zeros(x.shape, x.dtype)), shapes)  # own init
+    stage2 = jax.tree_util.tree_map(lambda x: jax.device_put(np.full(x.shape, 0.5, x.dtype)), shapes)
+    monkeypatch.setattr(frozen, "restore_params", lambda path: (stage2, {}, {}))
 
     @dataclasses.dataclass
     class State:
