@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Multi-process CPU run on this machine (gloo collectives), for testing multi-host code paths.
 # Usage: launch/local.sh NUM_PROCESSES DEVICES_PER_PROCESS <train arguments...>
-# e.g.   launch/local.sh 2 1 --config=configs/demo.py --workdir=/tmp/run --config.mesh.data=1 --config.mesh.fsdp=2
-# (one CPU device per process: XLA:CPU runs several fake devices' gloo collectives out of order now and then,
-# docs/known_issues.md)
+# e.g.   launch/local.sh 2 1 --config=configs/demo.py --workdir=/tmp/run --config.mesh.data=2
+# (one CPU device per process, data-parallel: XLA:CPU's gloo collectives between several fake devices of a
+# process, and its reduce-scatter, abort or hang now and then: docs/known_issues.md)
 # Like `srun --kill-on-bad-exit=1`: the first process to fail fails the job (its exit code); the others get
 # AGRA_PEER_GRACE_S (default: the heartbeat timeout + 30 s) to end on their own, then are killed. A SIGTERM or
 # SIGINT to this script reaches every training process (SIGTERM: they checkpoint at the same step and exit 0).

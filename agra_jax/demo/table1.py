@@ -355,8 +355,8 @@ def run_protocol(workdir: str, p: Protocol, config_path: str = "configs/demo.py"
     out = os.path.join(workdir, "analysis")
     pieces.get("stage1/text_attention", lambda: measure_diagnostics(stage1, diag, f"{out}/stage1", p, "text_attention"))
 
-    for arm in ARMS:
-        for seed in p.seeds:
+    for seed in p.seeds:  # seed-major: an interrupted protocol holds whole paired seeds of every arm first
+        for arm in ARMS:
             run = f"{arm}_s{seed}"
             over = run_overrides(p, "joint", seed, stage1)
             for step in p.cka_points:

@@ -1,4 +1,4 @@
-"""Multi-process runs end, on loopback (``launch/local.sh``, 2 processes x 1 CPU device, FSDP across them, the
+"""Multi-process runs end, on loopback (``launch/local.sh``, 2 processes x 1 CPU device, data-parallel, the
 ``tiny`` preset), in one shared sequence of runs on one workdir:
 
 1. the README's multi-process demo command, evaluation included, exits 0 (the reference losses);
@@ -8,8 +8,9 @@
 4. the same command in 1 process x 2 devices resumes the 2-process checkpoint (data position included) and
    continues with the reference's losses.
 
-One device per process: XLA:CPU runs several fake devices' collectives out of order now and then, which gloo turns
-into an abort (docs/known_issues.md). A phase that fails with a stall or starved heartbeats (the same page) is run
+One device per process, data-parallel (one all-reduce of the gradients per step): XLA:CPU's gloo collectives
+between several fake devices of a process, and its reduce-scatter (FSDP), abort or hang now and then
+(docs/known_issues.md). A phase that fails with a stall or starved heartbeats (the same page) is run
 once more from its workdir as it was, and says so; a second failure, or any other, fails the test.
 """
 
@@ -29,12 +30,12 @@ import pytest
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 NUM_STEPS = 5  # room after a SIGTERM stop at step 2 or 3 for a resumed step before the kill
-# The README's command (launch/local.sh 2 1 ... tiny, fsdp=2) shrunk to a test: fewer episodes, one split.
+# The README's command (launch/local.sh 2 1 ... tiny, data=2) shrunk to a test: fewer episodes, one split.
 ARGS = (
     "--config=configs/demo.py",
     f"--config.train.num_steps={NUM_STEPS}",
-    "--config.mesh.data=1",
-    "--config.mesh.fsdp=2",
+    "--config.mesh.data=2",
+    "--config.mesh.fsdp=1",
     "--config.model.preset=tiny",
     "--config.init.video_dit=",
     "--config.init.allow_random=True",  # the tiny preset has no shipped weights
