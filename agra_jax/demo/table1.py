@@ -376,12 +376,34 @@ def run_protocol(workdir: str, p: Protocol, config_path: str = "configs/demo.py"
     return summary
 
 
+def write_partial_report(workdir: str, p: Protocol) -> str:
+    """``DIR/table1_partial.md`` (and ``summary_partial.json``) over the seeds finished in every arm, while the
+    protocol runs or after an interruption; nothing is trained or measured. Returns the Markdown's path."""
+    workdir = os.path.abspath(workdir)
+    pin_protocol(workdir, p)  # a DIR of another protocol is refused here too
+    root = os.path.join(workdir, "pieces")
+    summary = table1_report.summarize(root, p, table1_report.finished_seeds(root, p))
+    with open(os.path.join(workdir, "summary_partial.json"), "w") as fh:
+        json.dump(summary, fh, indent=1)
+    path = os.path.join(workdir, "table1_partial.md")
+    with open(path, "w") as fh:
+        fh.write(table1_report.markdown(summary, p))
+    return path
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--workdir", required=True, help="where every run, piece and the table go")
     parser.add_argument("--smoke", action="store_true", help="the same pipeline at a tiny budget (SMOKE)")
     parser.add_argument("--config", default="configs/demo.py", help="the demo config file (run from the repo root)")
+    parser.add_argument(
+        "--report", action="store_true", help="only write DIR/table1_partial.md over the seeds finished in every arm"
+    )
     args = parser.parse_args(argv)
+    protocol = SMOKE if args.smoke else FULL
+    if args.report:
+        print(f"table1: {write_partial_report(args.workdir, protocol)}")
+        return
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("agra_jax").setLevel(logging.INFO)  # orbax's INFO lines (absl, std logger) stay quiet
 
@@ -390,7 +412,7 @@ def main(argv: list[str] | None = None) -> None:
     jax.config.update("jax_compilation_cache_dir", os.path.expanduser("~/.cache/agra_jax/xla"))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     t0 = time.time()
-    run_protocol(args.workdir, SMOKE if args.smoke else FULL, args.config)
+    run_protocol(args.workdir, protocol, args.config)
     print(f"table1: {os.path.join(os.path.abspath(args.workdir), 'table1.md')} ({time.time() - t0:.0f} s this call)")
 
 

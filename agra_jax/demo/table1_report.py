@@ -78,6 +78,8 @@ def verdict(agra: dict, wam: dict, direction: int) -> str:
         return ""
     d = direction * (agra["mean"] - wam["mean"])
     se = math.hypot(agra["se"], wam["se"])
+    if not math.isfinite(se):
+        return "one seed: no standard error"
     if se == 0:
         return "no difference" if d == 0 else ("paper's direction" if d > 0 else "opposite direction")
     z = d / se
@@ -88,13 +90,24 @@ def verdict(agra: dict, wam: dict, direction: int) -> str:
     return "opposite, within noise" if z > -2 else "opposite direction"
 
 
-def summarize(root: str, p) -> dict:
-    arms = {arm: [run_values(root, f"{arm}_s{seed}", p) for seed in p.seeds] for arm in ARMS}
+def finished_seeds(root: str, p) -> list[int]:
+    """The training seeds whose runs are finished (closed loop measured, their last piece) in every arm."""
+    done = lambda arm, seed: os.path.exists(os.path.join(root, f"{arm}_s{seed}", "closed_loop.json"))  # noqa: E731
+    return [seed for seed in p.seeds if all(done(arm, seed) for arm in ARMS)]
+
+
+def summarize(root: str, p, seeds: list[int] | None = None) -> dict:
+    """The summary over ``seeds`` (default: all of the protocol's; fewer for an interrupted protocol's table)."""
+    seeds = list(p.seeds) if seeds is None else list(seeds)
+    if not seeds:
+        raise ValueError(f"{root}: no training seed is finished in every arm yet")
+    arms = {arm: [run_values(root, f"{arm}_s{seed}", p) for seed in seeds] for arm in ARMS}
     table = {arm: {k: stats([r[k] for r in runs]) for k in runs[0]} for arm, runs in arms.items()}
     s1 = _load(root, "stage1/text_attention")["summary"]["in_instructed_object_mask"]
     layer = _load(root, f"agra_l8_s{p.seeds[0]}/cka_{p.cka_points[0]}")["layer"]
     return {
         "protocol": dataclasses.asdict(p),
+        "seeds": seeds,
         "arms": table,
         "verdicts": {k: verdict(table["agra_l8"][k], table["wam"][k], d) for k, _, d, _ in measures(p) if d},
         "stage1_text_object": s1["instructed_object_words"][layer],
@@ -110,7 +123,17 @@ def _cell(s: dict) -> str:
 def markdown(summary: dict, p) -> str:
     """The ``docs/toyworld_table1.md``-ready table."""
     arms = summary["arms"]
-    lines = [
+    seeds = summary.get("seeds", list(p.seeds))
+    partial = (
+        []
+        if seeds == list(p.seeds)
+        else [
+            f"**Partial**: seeds {', '.join(map(str, seeds))} of {', '.join(map(str, p.seeds))} are finished in every "
+            "arm; the protocol is still running (rerun the command to continue), and the table is over those seeds.",
+            "",
+        ]
+    )
+    lines = partial + [
         f"Toy world, protocol `{p.name}` (`python -m agra_jax.demo.table1`): {len(p.seeds)} training seeds per arm "
         f"({', '.join(map(str, p.seeds))}), {p.steps} joint steps x batch {p.batch} from one {p.stage1_steps}-step "
         f"stage-1 checkpoint; diagnostics on {p.diag_samples} windows of {p.diag_episodes} held-out scenes (data seed "

@@ -58,7 +58,7 @@ def test_resume_skips_finished_pieces(monkeypatch, tmp_path):
     calls: list = []
     _fakes(monkeypatch, calls)
     summary = table1.run_protocol(str(tmp_path), P)
-    runs = [f"{arm}_s{seed}" for arm in table1_report.ARMS for seed in P.seeds]
+    runs = [f"{arm}_s{seed}" for seed in P.seeds for arm in table1_report.ARMS]  # seed-major
     stage1 = os.path.join(str(tmp_path), "runs", "stage1", "checkpoints", str(P.stage1_steps))
     trains = [c for c in calls if c[0] == "train"]
     assert trains[0] == ("train", "stage1", P.stage1_steps, None, "video_only")
@@ -121,3 +121,21 @@ def test_mean_standard_error_and_verdict():
     near = {"mean": 0.6, "se": 0.1}
     assert table1_report.verdict(near, lo, +1) == "paper's direction, within noise"
     assert table1_report.verdict(lo, near, +1) == "opposite, within noise"
+
+
+def test_partial_report_over_the_seeds_finished_in_every_arm(monkeypatch, tmp_path):
+    """``--report`` on an interrupted protocol: a table over the seeds every arm has finished, marked partial."""
+    _fakes(monkeypatch, [])
+    table1.run_protocol(str(tmp_path), P)
+    (tmp_path / "pieces" / "freeze_backbone_s1" / "closed_loop.json").unlink()  # seed 1 unfinished in one arm
+    assert table1_report.finished_seeds(str(tmp_path / "pieces"), P) == [0]
+    table1.main([f"--workdir={tmp_path}", "--smoke", "--report"])
+    summary = json.loads((tmp_path / "summary_partial.json").read_text())
+    assert summary["seeds"] == [0] and summary["arms"]["wam"]["aim"]["n"] == 1
+    assert set(summary["verdicts"].values()) == {"one seed: no standard error"}
+    text = (tmp_path / "table1_partial.md").read_text()
+    assert text.startswith("**Partial**: seeds 0 of 0, 1 are finished in every arm")
+    for f in (tmp_path / "pieces" / "wam_s0").glob("*.json"):
+        f.unlink()
+    with pytest.raises(ValueError, match="no training seed is finished"):
+        table1.main([f"--workdir={tmp_path}", "--smoke", "--report"])
