@@ -26,7 +26,7 @@ import numpy as np
 from agra_jax.data.config import DataConfig
 from agra_jax.data.normalize import Normalizer
 from agra_jax.data.pipeline import open_source
-from agra_jax.data.video import resize
+from agra_jax.data.resize import resize
 from agra_jax.demo.recipe import evaluate as closed_loop
 from agra_jax.diagnostics.data import checkpoint_workdir, source_config
 from agra_jax.policy import load_policy, resolve_checkpoint

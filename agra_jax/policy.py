@@ -26,8 +26,8 @@ import numpy as np
 from agra_jax.config.saved import saved_config
 from agra_jax.config.typed import wam_config_from
 from agra_jax.data.hashed_text import hashed_text_table
+from agra_jax.data.resize import resize
 from agra_jax.data.text import load_text_table
-from agra_jax.data.video import resize
 from agra_jax.models import vae as vae_lib
 from agra_jax.models.wam import sample_actions
 from agra_jax.models.wam_config import WAMConfig

@@ -31,7 +31,6 @@ import sys
 
 from agra_jax.bench.check import run_check
 from agra_jax.bench.compare_torch import compare_torch, format_compare
-from agra_jax.bench.data import bench_loader, format_loader
 from agra_jax.bench.infer import bench_infer, format_infer
 from agra_jax.bench.memory import bench_memory, format_memory
 from agra_jax.bench.train import bench_train, format_train
@@ -160,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         result = bench_infer(config, batch_sizes=sizes, warmup=args.warmup, iters=args.iters)
         text = format_infer(result, config)
     elif args.what == "data":
-
+        from agra_jax.bench.data import bench_loader, format_loader  # the loader: grain, PyAV (not on the GPU image)
         result = bench_loader(config, consume=args.consume, num_workers=args.num_workers, num_batches=args.iters)
         text = format_loader(result)
     else:

@@ -11,8 +11,6 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from agra_jax.data.synthetic import write_lerobot
-
 log = logging.getLogger("agra_jax.bench")
 
 
@@ -62,6 +60,7 @@ def ensure_bench_data(config, workdir: str):
         if "toyworld" in config and config.toyworld.enabled:
             config.toyworld.episodes = min(config.toyworld.episodes, 6)
         elif not config.data.sources:
+            from agra_jax.data.synthetic import write_lerobot  # PyAV: not on the GPU image, and only here
 
             h, w = config.data.image_size
             need = config.data.num_frames * config.data.frame_stride + config.data.action_horizon

@@ -18,8 +18,8 @@ import dataclasses
 import numpy as np
 
 from agra_jax.data.normalize import Normalizer
+from agra_jax.data.resize import resize
 from agra_jax.data.sources.base import Source
-from agra_jax.data.video import resize
 
 
 def window_index(source: Source, positions: list[int]) -> np.ndarray:

@@ -22,7 +22,7 @@ from PIL import Image
 
 from agra_jax.data.config import SourceConfig
 from agra_jax.data.pipeline import open_source
-from agra_jax.data.video import resize
+from agra_jax.data.resize import resize
 from agra_jax.models.agra_targets import latent_frame_indices
 from agra_jax.models.layers import nearest_resize_indices
 from agra_jax.toyworld.lerobot_writer import read_ground_truth, read_scenes

@@ -7,7 +7,6 @@ from __future__ import annotations
 import dataclasses
 
 from agra_jax.config.errors import ConfigError
-from agra_jax.data.segmentation import INSTRUCTED_BOX, NUM_CLASSES
 from agra_jax.models.target_encoder_config import TargetEncoderConfig, dinov2_config, siglip_config
 from agra_jax.models.target_encoders import VisionTransformer
 from agra_jax.training import flops as flops_lib
@@ -34,6 +33,7 @@ class TargetSpec:
             raise ConfigError(f"target.instructed_weight={weight}: needs >= 0, and > 0 only with kind='segmentation'")
         if kind == "segmentation":
             # imported here: the toy world's classes import agra_jax.toyworld (PIL, PyAV), not needed by other kinds
+            from agra_jax.data.segmentation import INSTRUCTED_BOX, NUM_CLASSES
 
             needed = INSTRUCTED_BOX + 1 if weight > 0 else NUM_CLASSES
             if wam_cfg.target_dim < needed:

@@ -19,8 +19,6 @@ import jax.numpy as jnp
 from agra_jax.config.errors import ConfigError
 from agra_jax.config.typed import data_config_from, wam_config_from
 from agra_jax.data.normalize import load_stats
-from agra_jax.data.pipeline import make_train_iterator, open_mixture
-from agra_jax.data.segmentation import segmentation_targets
 from agra_jax.models import vae as vae_lib
 from agra_jax.models.agra_targets import build_agra_targets, latent_frame_indices
 from agra_jax.models.wam import WorldActionModel, _dummy_inputs, compute_loss
@@ -67,6 +65,7 @@ class WAMTask:
 
     def _policy_assets(self) -> dict:
         """What inference needs besides weights: vocabulary, shapes and per-embodiment normalisation."""
+        from agra_jax.data.pipeline import open_mixture  # grain: not on the GPU image (synthetic benches)
 
         mix = open_mixture(self.data_config)
         embodiments = []
@@ -169,6 +168,7 @@ class WAMTask:
             if self.target.kind == "segmentation":
                 # imported here: the toy world's class maps import agra_jax.toyworld (PIL, PyAV), which the
                 # benchmarks of other targets must not need
+                from agra_jax.data.segmentation import segmentation_targets
 
                 inputs["agra_target"] = segmentation_targets(
                     batch["target_classes"], self.target.dim, grid, self.target.instructed_weight
@@ -186,6 +186,7 @@ class WAMTask:
     # ---------------------------------------------------------------- data
     def data_iterator(self, local_batch: int, process_index: int, process_count: int):
 
+        from agra_jax.data.pipeline import make_train_iterator  # grain: not on the GPU image (synthetic benches)
         it = make_train_iterator(
             self.data_config,
             batch_size_per_process=local_batch,

@@ -6,9 +6,9 @@ import pytest
 
 from agra_jax.data.config import SourceConfig
 from agra_jax.data.normalize import Normalizer
+from agra_jax.data.resize import resize
 from agra_jax.data.sources.lerobot import LeRobotSource
 from agra_jax.data.synthetic import TASKS, action_of, frame_image, state_of, write_lerobot
-from agra_jax.data.video import resize
 from agra_jax.data.windows import WindowSpec, make_window
 
 LENGTHS = [7, 5, 9]

@@ -9,7 +9,7 @@ import os
 import numpy as np
 import pytest
 
-from agra_jax.data.video import resize
+from agra_jax.data.resize import resize
 from agra_jax.policy import Policy, resolve_checkpoint, restore_policy_inputs
 
 
