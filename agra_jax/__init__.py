@@ -3,6 +3,7 @@
 ``agra_jax.load_policy(checkpoint)`` returns the deployable JAX policy (see :mod:`agra_jax.policy`);
 ``agra_jax.convert.load_torch(kind, path)`` imports public PyTorch weights.
 """
+
 from agra_jax.policy import load_policy as _load
 
 

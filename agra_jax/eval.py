@@ -150,7 +150,6 @@ def evaluate(args: argparse.Namespace, policy=None) -> dict:
     off = report["offline"]["normalized"]
     print(f"offline: normalised MSE {off['mse']:.4f} (per step {np.round(off['mse_per_step'], 4).tolist()})")
     if toy and args.closed_loop_episodes > 0:
-
         splits = args.splits.split(",") if args.splits else list(policy.config.toyworld.eval_splits)
         report["closed_loop"] = closed_loop(
             step_dir, splits, args.closed_loop_episodes, out, seed=policy.config.toyworld.eval_seed

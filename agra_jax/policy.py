@@ -149,7 +149,6 @@ class Policy:
             raise ValueError(f"obs['image'] must be uint8 [B, H, W, 3], got {image.dtype} {image.shape}")
         b = image.shape[0]
         if tuple(image.shape[1:3]) != self.image_size:
-
             image = resize(image, self.image_size, self.resize_mode)
         emb = np.asarray(obs["embodiment_id"], np.int32).reshape(-1)
         bad = sorted(set(emb.tolist()) - set(self.embodiments))

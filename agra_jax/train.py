@@ -47,7 +47,6 @@ def main(argv: list[str]) -> None:
         logging.getLogger("agra_jax").setLevel(logging.INFO)
     multihost.initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)
 
-
     config = _CONFIG.value
     if config.train.compilation_cache:
         jax.config.update("jax_compilation_cache_dir", os.path.expanduser(config.train.compilation_cache))

@@ -121,13 +121,11 @@ def main(argv: list[str] | None = None) -> int:
             flags = os.environ.get("XLA_FLAGS", "")
             os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={counts[0]}".strip()
 
-
     enable_compilation_cache()
 
     spec = args.config or DEFAULT_CONFIG.get(args.what)
     config = load_config(spec, overrides) if spec else None
     if args.what == "train" and args.compare_torch:
-
         result = compare_torch(
             config,
             batch_size=args.batch_size,
@@ -137,11 +135,9 @@ def main(argv: list[str] | None = None) -> int:
         )
         text = format_compare(result)
     elif args.what == "train":
-
         result = bench_train(config, warmup=args.warmup, iters=args.iters)
         text = format_train(result)
     elif args.what == "memory":
-
         if args.head_remat:
             with config.unlocked():
                 config.model.head_remat = args.head_remat
@@ -154,16 +150,15 @@ def main(argv: list[str] | None = None) -> int:
         )
         text = format_memory(result)
     elif args.what == "infer":
-
         sizes = tuple(int(x) for x in args.batch_sizes.split(","))
         result = bench_infer(config, batch_sizes=sizes, warmup=args.warmup, iters=args.iters)
         text = format_infer(result, config)
     elif args.what == "data":
         from agra_jax.bench.data import bench_loader, format_loader  # the loader: grain, PyAV (not on the GPU image)
+
         result = bench_loader(config, consume=args.consume, num_workers=args.num_workers, num_batches=args.iters)
         text = format_loader(result)
     else:
-
         result = bench_vae(config, iters=args.iters)
         text = format_vae(result)
     if args.json:

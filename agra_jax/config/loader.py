@@ -35,7 +35,7 @@ class JsonListParser(flags.ArgumentParser):
             value = json.loads(argument)
         except json.JSONDecodeError as err:
             raise ValueError(
-                f"expected a JSON list, e.g. '[{{\"name\": \"robot\", \"format\": \"lerobot\", \"path\": \"/data\"}}]'"
+                f'expected a JSON list, e.g. \'[{{"name": "robot", "format": "lerobot", "path": "/data"}}]\''
                 f" (double quotes, true/false): {err}"
             ) from None
         if not isinstance(value, list):

@@ -25,7 +25,7 @@ def data_config_from(config, workdir: str) -> DataConfig:
     if not data["sources"]:
         raise ConfigError(
             "data.sources is empty: give at least one dataset, e.g. "
-            "--config.data.sources='[{\"name\": \"robot\", \"format\": \"lerobot\", \"path\": \"/data/robot\"}]'"
+            '--config.data.sources=\'[{"name": "robot", "format": "lerobot", "path": "/data/robot"}]\''
         )
     for i, s in enumerate(data["sources"]):
         if not isinstance(s, dict):

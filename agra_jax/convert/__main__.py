@@ -45,7 +45,6 @@ def _overrides(pairs: Sequence[str]) -> dict:
 def to_jax(kind: str, src: str, out: str, overrides: dict | None = None) -> str:
     """Convert PyTorch weights at ``src`` (strict) and save them with ``jax_params.save_converted``."""
 
-
     if kind not in KINDS:
         raise ValueError(f"--kind={kind!r} unknown; choose one of {list(KINDS)}")
     # stored losslessly in fp32; training casts to vae.dtype / target.dtype when it loads them
@@ -83,7 +82,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(f"--kind={args.kind!r} unknown; choose one of {list(KINDS)}")
         print(to_jax(args.kind, args.src, args.out, _overrides(args.set)))
     elif args.checkpoint:
-
         dirs = export_policy(args.checkpoint, args.out, dtype=args.dtype, video_format=args.video_format)
         print(json.dumps(dirs, indent=2))
     else:

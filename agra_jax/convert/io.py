@@ -28,7 +28,6 @@ def _torch_to_numpy(tensor) -> np.ndarray:
 
     tensor = tensor.detach().cpu()
     if tensor.dtype == torch.bfloat16:
-
         return tensor.view(torch.int16).numpy().view(ml_dtypes.bfloat16)
     return tensor.numpy()
 
@@ -39,7 +38,6 @@ def _read_safetensors(path: str) -> StateDict:
         return dict(load_file(path))
     except Exception as err:  # bf16 files: numpy backend cannot always decode, fall back to flax
         try:
-
             return {k: np.asarray(v) for k, v in load_flax(path).items()}
         except Exception:
             raise ValueError(f"could not read safetensors file {path}: {err}") from err

@@ -49,7 +49,6 @@ def main(argv) -> None:
         with open(f.instructions) as fh:
             texts = sorted(set(json.load(fh)))
     elif f.config is not None:
-
         cfg = f.config
         texts = instruction_vocab(cfg.data if "data" in cfg else cfg)
         if not max_length and "text" in cfg:

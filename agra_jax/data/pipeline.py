@@ -53,13 +53,10 @@ log = logging.getLogger(__name__)
 def open_source(cfg: SourceConfig) -> Source:
     """Dispatch on ``cfg.format`` to the reader."""
     if cfg.format == "lerobot":
-
         return LeRobotSource(cfg)
     if cfg.format == "egodex":
-
         return EgoDexSource(cfg)
     if cfg.format == "rlds":
-
         return RLDSSource(cfg)
     raise ConfigError(f"SourceConfig.format: unknown {cfg.format!r}")
 

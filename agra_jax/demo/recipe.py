@@ -43,7 +43,6 @@ def prepare_toyworld_data(config, workdir: str) -> None:
         log.info("wrote %d toy-world episodes to %s in %.1fs", t.episodes, root, time.time() - t0)
     stats_path = config.data.stats_path.replace("{workdir}", workdir)
     if jax.process_index() == 0 and not os.path.exists(stats_path):
-
         data = config.data.to_dict()
         data["stats_path"] = ""
         data["sources"] = [dict(s, path=s["path"].replace("{workdir}", workdir)) for s in data["sources"]]

@@ -130,6 +130,7 @@ def verify(recorded: Mapping[str, dict] | None, inputs: Mapping[str, tuple[str, 
     lines += changes({f: recorded[f] for f in current if f in recorded}, current)
     if lines:
         raise InputChangedError(
-            f"{where} was trained with other input files than these:\n  " + "\n  ".join(lines)
+            f"{where} was trained with other input files than these:\n  "
+            + "\n  ".join(lines)
             + "\nrestore the files the run used, or retrain with these"
         )

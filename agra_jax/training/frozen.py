@@ -103,7 +103,6 @@ def load_initial_params(task, state):
     config = task.config
     from_checkpoint: dict[str, Any] = {}
     if config.init.checkpoint:
-
         params, saved, _ = restore_params(config.init.checkpoint)
         from_checkpoint = {group: params[group] for group in state.params if group in params}
         if saved.get("train", {}).get("stage") == "video_only":  # its head is an untrained init: this run's own

@@ -49,8 +49,9 @@ def check_inputs(config, *, target_encoder: bool) -> None:
         return
     lines = "\n".join(f"  {field}: {HOW[field]}" for field in missing)
     if config.init.allow_random:
-        log.warning("init.allow_random=True: starting without pretrained inputs (random weights, hashed text):\n%s",
-                    lines)
+        log.warning(
+            "init.allow_random=True: starting without pretrained inputs (random weights, hashed text):\n%s", lines
+        )
         return
     raise MissingInputError(
         f"config {config.get('name', '')!r} leaves {len(missing)} input(s) empty; the run would start them random:\n"

@@ -140,7 +140,6 @@ def barrier(name: str, timeout_s: float = 1800.0, *, during: str | None = None) 
     set_activity(f"barrier {name!r}" + (f" in {during}" if during else ""))
     client = _client()
     if client is None:  # initialised by another runtime (e.g. a TPU slice): fall back to a device collective
-
         multihost_utils.sync_global_devices(name)
         return
     try:
@@ -167,7 +166,6 @@ def any_process_flagged(reason: str | None, check: int, timeout_s: float | None 
     timeout_s = step_timeout_s() if timeout_s is None else timeout_s
     client = _client()
     if client is None:  # another runtime: a device all-gather of the flags
-
         flags = np.asarray(multihost_utils.process_allgather(np.asarray([reason is not None], np.int32))).ravel()
         hit = np.flatnonzero(flags)
         return f"{reason or 'stop flag'} (process {int(hit[0])})" if hit.size else None

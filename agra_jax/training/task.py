@@ -187,6 +187,7 @@ class WAMTask:
     def data_iterator(self, local_batch: int, process_index: int, process_count: int):
 
         from agra_jax.data.pipeline import make_train_iterator  # grain: not on the GPU image (synthetic benches)
+
         it = make_train_iterator(
             self.data_config,
             batch_size_per_process=local_batch,

@@ -57,9 +57,7 @@ def load_weights(kind: str, path: str, field: str, **overrides: Any) -> tuple[di
             return cfg, params
         module, variables = load_torch(kind, path, **overrides)
     except (ValueError, KeyError) as err:  # KeyMapError is a ValueError
-        raise ConfigError(
-            f"{field}={path} is not a {KIND_NAMES[kind]} checkpoint{_holds(path)}:\n{err}"
-        ) from err
+        raise ConfigError(f"{field}={path} is not a {KIND_NAMES[kind]} checkpoint{_holds(path)}:\n{err}") from err
     return dataclasses.asdict(module.cfg), variables["params"]
 
 
