@@ -5,8 +5,8 @@
 2. SIGTERM to process 1 only: every process stops at the same step, checkpoints it once and exits 0;
 3. the same command again, then ``kill -9`` of process 1: process 0 exits non-zero within the README's bound,
    naming the step it was in; no process is left; the steps it ran equal the reference's;
-4. the same command in 1 process x 2 devices resumes the 2-process checkpoint (data position included) and
-   continues with the reference's losses.
+4. the same command in 1 process x 8 devices (data-parallel) resumes the 2-process checkpoint (data position
+   included) and continues with the reference's losses.
 
 One device per process, data-parallel (one all-reduce of the gradients per step): XLA:CPU's gloo collectives
 between several fake devices of a process, and its reduce-scatter (FSDP), abort or hang now and then
@@ -64,8 +64,8 @@ def _start(workdir: str, log_name: str, nproc: int, heartbeat_s: int = 300) -> s
         cmd = ["bash", "launch/local.sh", str(nproc), "1", *args]
     else:
         timeouts = "--xla_cpu_collective_timeout_seconds=1800 --xla_cpu_collective_call_terminate_timeout_seconds=1800"
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count=2 {timeouts}"
-        cmd = [sys.executable, "-m", "agra_jax.train", *args]
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count=8 {timeouts}"
+        cmd = [sys.executable, "-m", "agra_jax.train", *args, "--config.mesh.data=8"]  # 8 devices, data-parallel
     log = open(os.path.join(os.path.dirname(workdir), log_name), "w")  # a file: an unread pipe would block
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     proc.log_path = log.name
@@ -277,12 +277,12 @@ def test_multihost_runs_end_and_resume_exactly(tmp_path):
     resume_from = _steps(work)[-1]
     assert resume_from < NUM_STEPS, "process 1 was killed after the last step"
 
-    # 4. the same command in 1 process x 2 devices: the 2-process checkpoint restores, data position included
+    # 4. the same command in 1 process x 8 devices: the 2-process checkpoint restores, data position included
     proc = _phase(work, lambda prefix: _run_to_the_end(work, f"{prefix}one.log", 1))
     assert f"resumed from {work}/checkpoints/{resume_from}" in _log(proc)
     resumed = _losses(work)
     assert sorted(resumed) == list(range(1, NUM_STEPS + 1))
-    for step in range(resume_from + 1, NUM_STEPS + 1):  # 1 x 2 vs 2 x 1 devices: the same maths, rtol as elsewhere
+    for step in range(resume_from + 1, NUM_STEPS + 1):  # 1 x 8 vs 2 x 1 devices: the same maths, rtol as elsewhere
         np.testing.assert_allclose(resumed[step], reference[step], rtol=2e-5, err_msg=f"step {step}")
     print(
         f"SIGTERM to process 1 -> every process exited 0 in {term_s:.1f} s (stopped at step {stopped}); "
