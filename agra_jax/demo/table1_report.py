@@ -117,7 +117,7 @@ def summarize(root: str, p, seeds: list[int] | None = None) -> dict:
 
 
 def _cell(s: dict) -> str:
-    return f"{s['mean']:.3f} ± {s['se']:.3f}"
+    return f"{s['mean']:.3f} ± {s['se']:.3f}" if math.isfinite(s["se"]) else f"{s['mean']:.3f} (one seed)"
 
 
 def markdown(summary: dict, p) -> str:
