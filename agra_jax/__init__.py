@@ -9,7 +9,6 @@ from agra_jax.policy import load_policy as _load
 
 def load_policy(checkpoint: str):
     """The JAX policy of a training checkpoint (step directory or workdir); see :mod:`agra_jax.policy`."""
-
     return _load(checkpoint)
 
 

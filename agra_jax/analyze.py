@@ -49,7 +49,6 @@ def parser() -> argparse.ArgumentParser:
 def analyze(args: argparse.Namespace, passes=None) -> dict:
     """Run one command; ``passes`` (a :class:`agra_jax.diagnostics.forward.Passes` over the policy of
     ``args.checkpoint``) may be reused across commands, with its compiled functions."""
-
     step_dir = resolve_checkpoint(args.checkpoint)
     passes = Passes(load_policy(step_dir)) if passes is None else passes
     policy = passes.policy

@@ -34,7 +34,6 @@ from agra_jax.toyworld.lerobot_writer import write_dataset
 
 
 def _heldout_toyworld(policy, out: str, split: str, episodes: int, seed: int) -> str:
-
     t = policy.config.toyworld
     root = os.path.join(out, f"heldout_{split}_seed{t.data_seed + 1 + seed}")
     if not os.path.exists(os.path.join(root, "toyworld", "info.json")):
@@ -46,7 +45,6 @@ def _heldout_toyworld(policy, out: str, split: str, episodes: int, seed: int) ->
 def _action_normalizer(policy, step_dir: str, source):
     """The training normaliser of the first source's actions (offset/scale and the q99 clip), from the
     checkpoint's stats asset."""
-
     with open(os.path.join(step_dir, "stats", "metadata")) as fh:
         stats = json.load(fh).get("stats", {})
     data = DataConfig.from_any(policy.config.data.to_dict())
@@ -57,7 +55,6 @@ def _action_normalizer(policy, step_dir: str, source):
 
 def offline_errors(policy, step_dir: str, data: str, *, episodes: int, window_stride: int, batch: int, seed: int):
     """Per-step error arrays over all windows of the first ``episodes`` episodes of ``data``."""
-
     cfg, emb = source_config(policy, step_dir, data)
     source = open_source(dataclasses.replace(cfg, episodes=()))
     e = policy.embodiments[emb]
@@ -124,7 +121,6 @@ def offline_errors(policy, step_dir: str, data: str, *, episodes: int, window_st
 
 
 def evaluate(args: argparse.Namespace, policy=None) -> dict:
-
     step_dir = resolve_checkpoint(args.checkpoint)
     policy = load_policy(step_dir) if policy is None else policy
     out = args.out or os.path.join(checkpoint_workdir(step_dir), "eval")

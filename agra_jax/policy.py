@@ -240,7 +240,6 @@ def restore_policy_inputs(step_dir: str) -> dict[str, Any]:
     """Everything a policy needs from checkpoint step dir ``step_dir``, checked: ``params``, ``config_json`` (as
     saved), ``config`` (laid over today's base), ``cfg`` (WAMConfig), ``assets``, ``vae_cfg``, ``vae_params`` and
     ``text_table`` -- the VAE and text cache only after their files are verified to be the ones training used."""
-
     params, config_json, assets = restore_params(step_dir)
     if assets.get("format") != ASSETS_FORMAT:
         raise ValueError(

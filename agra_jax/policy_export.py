@@ -45,7 +45,6 @@ def _check_items(step_dir: str) -> None:
 def load_checkpoint(checkpoint: str) -> dict[str, Any]:
     """Everything the policy needs from a checkpoint, validated (:func:`agra_jax.policy.restore_policy_inputs`),
     as numpy: params, configs, assets, VAE, text table."""
-
     if os.path.isdir(checkpoint) and not os.path.isdir(os.path.join(checkpoint, "params")):
         if any(os.path.isdir(os.path.join(checkpoint, i)) for i in ("config", "stats", "state")):
             _check_items(checkpoint)  # a step directory missing its params item

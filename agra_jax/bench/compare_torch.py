@@ -46,7 +46,6 @@ def small_wam_config(config) -> tuple[WAMConfig, tuple[int, int, int], int]:
 
     The remat policies stay the config's: they are a speed choice of the JAX side (the demo's ``save_attn``
     is faster on CPU than keeping every residual), the torch reference keeps its activations."""
-
     cfg = wam_config_from(config)
     cfg = cfg.replace(
         video=cfg.video.replace(dtype="float32", attention_impl="xla"),
@@ -100,7 +99,6 @@ def _install_resize_shim() -> None:
 
 def jax_trainer(cfg: WAMConfig, params: dict, config) -> tuple[Any, Any]:
     """``(state, step)``: the project's train step on precomputed inputs (``frozen`` is empty)."""
-
     labels = param_labels(params, config.train.stage, cfg.freeze_backbone)
     tx, schedules = make_optimizer(config.optim, config.train.num_steps, labels)
 

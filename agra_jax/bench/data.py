@@ -65,7 +65,6 @@ def bench_data(
 
 def consumption_at_mfu(config, *, target_mfu: float = 0.55, peak_tflops: float = 989.0) -> float:
     """Samples/s one accelerator consumes running ``config``'s step at ``target_mfu`` (analytic FLOPs)."""
-
     with tempfile.TemporaryDirectory() as tmp:
         task = build_task(ensure_bench_data(config, tmp), tmp)
         flops = task.flops_per_step(1)

@@ -44,7 +44,6 @@ def _overrides(pairs: Sequence[str]) -> dict:
 
 def to_jax(kind: str, src: str, out: str, overrides: dict | None = None) -> str:
     """Convert PyTorch weights at ``src`` (strict) and save them with ``jax_params.save_converted``."""
-
     if kind not in KINDS:
         raise ValueError(f"--kind={kind!r} unknown; choose one of {list(KINDS)}")
     # stored losslessly in fp32; training casts to vae.dtype / target.dtype when it loads them
@@ -55,7 +54,6 @@ def to_jax(kind: str, src: str, out: str, overrides: dict | None = None) -> str:
 
 
 def converted_to_torch(src: str, out: str, dtype: str = "float32") -> str:
-
     kind, cfg, params = load_converted(src)
     return export_weights(kind, params, cfg, out, dtype=dtype)
 

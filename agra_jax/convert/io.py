@@ -33,7 +33,6 @@ def _torch_to_numpy(tensor) -> np.ndarray:
 
 
 def _read_safetensors(path: str) -> StateDict:
-
     try:
         return dict(load_file(path))
     except Exception as err:  # bf16 files: numpy backend cannot always decode, fall back to flax

@@ -97,7 +97,6 @@ def rules(cfg: WAMConfig) -> list[Rule]:
 
 def torch_to_params(state_dict: Mapping[str, Any], cfg: WAMConfig, *, source: str = "policy state dict") -> dict:
     """Strict import of a torch-reference state dict into the JAX parameter dict (numpy leaves)."""
-
     state = {k: np.asarray(v.detach().cpu().numpy() if hasattr(v, "detach") else v) for k, v in state_dict.items()}
     return torch_to_flax(state, rules(cfg), abstract_params(cfg), source=source)
 

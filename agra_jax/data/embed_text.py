@@ -42,7 +42,6 @@ def embedding_width(model) -> int:
 
 
 def main(argv) -> None:
-
     f = flags.FLAGS
     max_length = f.max_length
     if f.instructions:
@@ -67,7 +66,6 @@ def main(argv) -> None:
 
 
 def _define_flags() -> None:
-
     define_config(help_string="training config (uses its data and text blocks)")
     flags.DEFINE_string("instructions", "", "JSON list of instructions instead of --config")
     flags.DEFINE_string("model", None, "local Cosmos-Reason1 / Qwen2.5-VL directory", required=True)

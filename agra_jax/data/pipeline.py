@@ -223,13 +223,11 @@ def restore_iterator_state(it: grain.DatasetIterator, state: str) -> None:
 def save_iterator_state(checkpoint_dir: str, step: int, it: grain.DatasetIterator) -> None:
     """Orbax: one ``CheckpointManager`` item ``data_iter`` through grain's handler (the training issue
     adds the same ``grain.checkpoint.CheckpointSave(it)`` to its ``args.Composite``)."""
-
     with ocp.CheckpointManager(checkpoint_dir, item_names=("data_iter",)) as mngr:
         mngr.save(step, args=ocp.args.Composite(data_iter=grain.checkpoint.CheckpointSave(it)))
         mngr.wait_until_finished()
 
 
 def load_iterator_state(checkpoint_dir: str, step: int, it: grain.DatasetIterator) -> None:
-
     with ocp.CheckpointManager(checkpoint_dir, item_names=("data_iter",)) as mngr:
         mngr.restore(step, args=ocp.args.Composite(data_iter=grain.checkpoint.CheckpointRestore(it)))

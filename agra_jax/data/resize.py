@@ -12,7 +12,6 @@ def resize(frames: np.ndarray, size: tuple[int, int], mode: str = "stretch") -> 
     ``stretch``: ignore the aspect ratio; ``crop``: centre-crop to the target aspect, then resize;
     ``pad``: resize to fit inside, then pad with black (letterbox).
     """
-
     from PIL import Image  # not on the GPU image (no PIL): imported where frames are resized
 
     H, W = size

@@ -37,7 +37,6 @@ def mixture_stats(data_config) -> dict[str, dict]:
 
 
 def main(argv) -> None:
-
     f = flags.FLAGS
     if f.config is not None:
         cfg = f.config
@@ -60,7 +59,6 @@ def main(argv) -> None:
 
 
 def _define_flags() -> None:
-
     define_config(help_string="training config file (uses its data block)")
     flags.DEFINE_string("out", "", "output JSON (default: data.stats_path)")
     flags.DEFINE_string("format", "lerobot", "source format without --config: lerobot | rlds | egodex")

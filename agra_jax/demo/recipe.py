@@ -32,7 +32,6 @@ def dataset_dir(workdir: str, split: str) -> str:
 
 def prepare_toyworld_data(config, workdir: str) -> None:
     """Write the toy-world dataset and ``stats.json`` into ``workdir`` unless they are there already."""
-
     t = config.toyworld
     h, w = config.data.image_size
     root = dataset_dir(workdir, t.train_split)
@@ -80,7 +79,6 @@ def evaluate(
 ) -> dict:
     """Closed-loop success per split and :func:`image_reliance` on the same scenes; writes ``eval.json``
     and one PNG grid per split into ``out_dir``."""
-
     policy = load_policy(checkpoint)
     h, w = policy.image_size
     os.makedirs(out_dir, exist_ok=True)

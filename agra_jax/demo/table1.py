@@ -223,7 +223,6 @@ def latest_step(run_dir: str) -> int:
 # ------------------------------------------------------------------------------------------------ heavy steps
 def prepare_data(config_path: str, workdir: str, p: Protocol) -> dict:
     """The training set + stats (``DIR/data/toyworld_id``, ``DIR/stats.json``) and the diagnostic scenes."""
-
     config = load_config(config_path, "wam")
     _set(config, {"toyworld.episodes": p.train_episodes, "toyworld.data_seed": 0})
     prepare_toyworld_data(config, workdir)
@@ -235,7 +234,6 @@ def prepare_data(config_path: str, workdir: str, p: Protocol) -> dict:
 
 def train_slice(config_path: str, workdir: str, variant: str, run: str, overrides: dict, stop_after: int) -> dict:
     """Train run ``run`` (``DIR/runs/<run>``, sharing ``DIR/data`` and ``DIR/stats.json``) to ``stop_after``."""
-
     run_dir = os.path.join(workdir, "runs", run)
     os.makedirs(run_dir, exist_ok=True)
     for name in ("data", "stats.json"):  # the demo recipe finds its data in the run's workdir
@@ -281,21 +279,18 @@ def step_dir(workdir: str, run: str, step: int) -> str:
 
 @functools.lru_cache(maxsize=2)  # the stage-1 checkpoint (every CKA) and the run's latest: one policy load each
 def _passes_and_samples(checkpoint: str, diag: str, p: Protocol):
-
     passes = Passes(load_policy(checkpoint))
     return passes, load_samples(passes.policy, checkpoint, data=diag, num=p.diag_samples, seed=0)
 
 
 def aligned_layer(passes) -> int:
     """The paper's layer 8 on this video DiT (``agra_l8``'s aligned layer on the configured preset)."""
-
     return variant("agra_l8", passes.policy.config.model.preset).agra_layers[0]
 
 
 def layer_features(checkpoint: str, diag: str, p: Protocol) -> tuple[int, np.ndarray]:
     """``(layer, [samples, T', gh, gw, D])``: the paper's layer 8 in the sigma = 1 pass (the head's input pass) on
     the diagnostic samples, seeded video noise (the same for every checkpoint)."""
-
     passes, samples = _passes_and_samples(checkpoint, diag, p)
     layer = aligned_layer(passes)
     x = passes.inputs(batch_observation(samples))
@@ -307,7 +302,6 @@ def layer_features(checkpoint: str, diag: str, p: Protocol) -> tuple[int, np.nda
 def measure_cka(checkpoint: str, stage1: str, diag: str, p: Protocol) -> dict:
     """Linear CKA of the paper's layer 8 between ``checkpoint`` and the stage-1 checkpoint: over every token of the
     sigma = 1 pass (what the bridge reads) and over the observed frame's tokens alone."""
-
     layer, ours = layer_features(checkpoint, diag, p)
     _, ref = layer_features(stage1, diag, p)
     flat = lambda x: x.reshape(-1, x.shape[-1])  # noqa: E731
@@ -321,7 +315,6 @@ def measure_cka(checkpoint: str, stage1: str, diag: str, p: Protocol) -> dict:
 
 def measure_diagnostics(checkpoint: str, diag: str, out: str, p: Protocol, which: str) -> dict:
     """``analyze attention`` / ``intervene`` / ``text-attention`` of ``checkpoint`` on the diagnostic samples."""
-
     passes, samples = _passes_and_samples(checkpoint, diag, p)
     if which == "attention":
         report = attention.run(passes, samples, out, seed=0)
@@ -335,7 +328,6 @@ def measure_diagnostics(checkpoint: str, diag: str, out: str, p: Protocol, which
 
 
 def measure_closed_loop(checkpoint: str, out: str, p: Protocol) -> dict:
-
     return evaluate(checkpoint, list(SPLITS), p.eval_episodes, out, seed=p.eval_seed)
 
 

@@ -124,7 +124,6 @@ def load_samples(
     policy, step_dir: str, *, data: str | None = None, num: int = 4, seed: int = 0, masks: str | None = None
 ) -> list[Sample]:
     """``num`` seeded window starts of the dataset (distinct episodes first), with masks when available."""
-
     cfg, emb = source_config(policy, step_dir, data)
     source = open_source(cfg)
     d = policy.config.data

@@ -135,7 +135,6 @@ def run(
     mask_threshold: float = 0.0,
     chunk: int = 32,
 ) -> dict:
-
     bad = [k for k in kinds if k not in KINDS]
     if bad:
         raise ValueError(f"interventions {bad} unknown; choose from {KINDS}")

@@ -27,7 +27,6 @@ from agra_jax.training.targets import TargetSpec
 
 def target_features(passes: Passes, samples: list[Sample]) -> tuple[str, np.ndarray]:
     """``(kind, [B, gh, gw, D])``: the checkpoint's AGRA target on each sample's observed frame."""
-
     policy = passes.policy
     spec = TargetSpec.from_config(policy.config.target, policy.cfg)
     grid = passes.token_grid[1:]

@@ -78,7 +78,6 @@ def save_grid(path: str | Path, rows: list[list[np.ndarray]], col_titles: list[s
 
 def save_mp4(path: str | Path, frames: np.ndarray, fps: int = 4) -> Path:
     """uint8 ``[T, H, W, 3]`` -> h264 mp4 (lossless yuv444p, PyAV), each frame shown ``1 / fps`` s."""
-
     path = Path(path)
     frames = np.asarray(frames, np.uint8)
     h, w = frames.shape[1:3]
@@ -88,7 +87,6 @@ def save_mp4(path: str | Path, frames: np.ndarray, fps: int = 4) -> Path:
 
 
 def write_json(path: str, report: dict) -> str:
-
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w") as fh:
         json.dump(report, fh, indent=2)

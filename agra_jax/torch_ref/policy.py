@@ -65,7 +65,6 @@ def _require(path: str, what: str) -> str:
 
 def _video_state(video_dir: str, cfg: WAMConfig, video_format: str) -> dict[str, np.ndarray]:
     """The video DiT tensors under diffusers names (NVIDIA ``net.*`` files are mapped by the Cosmos tables)."""
-
     state = read_state_dict(video_dir, weights_name="diffusion_pytorch_model")
     if cosmos.detect_format(state) == "nvidia":
         flat = torch_to_flax(

@@ -122,7 +122,6 @@ def activity() -> str:
 
 
 def _client():
-
     return distributed.global_state.client
 
 

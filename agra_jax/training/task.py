@@ -136,11 +136,9 @@ class WAMTask:
         return self.model.init(rng, *_dummy_inputs(self.cfg, grid, 4))["params"]
 
     def init_frozen(self) -> dict:
-
         return init_frozen(self)
 
     def load_initial_params(self, state):
-
         return load_initial_params(self, state)
 
     # ---------------------------------------------------------------- the loss
@@ -185,7 +183,6 @@ class WAMTask:
 
     # ---------------------------------------------------------------- data
     def data_iterator(self, local_batch: int, process_index: int, process_count: int):
-
         from agra_jax.data.pipeline import make_train_iterator  # grain: not on the GPU image (synthetic benches)
 
         it = make_train_iterator(

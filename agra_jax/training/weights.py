@@ -50,7 +50,6 @@ def _holds(path: str) -> str:
 def load_weights(kind: str, path: str, field: str, **overrides: Any) -> tuple[dict, Any]:
     """``(config dict, params)`` of the weights at ``path``; ``overrides`` go to the PyTorch loader
     (``param_dtype="float32"`` keeps the file's values exact; the caller casts to the run's dtype)."""
-
     try:
         if is_converted(path):
             _, cfg, params = load_converted(path, expected_kind=kind)

@@ -165,7 +165,6 @@ class RLDSSource(Source):
         return images
 
     def frames(self, pos: int, frame_idx: np.ndarray) -> np.ndarray:
-
         images = self._encoded_images(pos)
         if len(images) != self.length(pos):
             raise DataError(f"{self.describe(pos)}: {len(images)} images for {self.length(pos)} steps")
