@@ -361,11 +361,18 @@ def run_protocol(workdir: str, p: Protocol, config_path: str = "configs/demo.py"
             pieces.get(f"{run}/closed_loop", lambda: measure_closed_loop(final, f"{where}/eval", p))  # noqa: B023
 
     summary = table1_report.summarize(pieces.root, p)
-    with open(os.path.join(workdir, "summary.json"), "w") as fh:
-        json.dump(summary, fh, indent=1)
-    with open(os.path.join(workdir, "table1.md"), "w") as fh:
-        fh.write(table1_report.markdown(summary, p))
+    write_tables(workdir, summary, p)
     return summary
+
+
+def write_tables(workdir: str, summary: dict, p: Protocol, suffix: str = "") -> str:
+    """``DIR/summary<suffix>.json`` and ``DIR/table1<suffix>.md``; returns the Markdown's path."""
+    with open(os.path.join(workdir, f"summary{suffix}.json"), "w") as fh:
+        json.dump(summary, fh, indent=1)
+    path = os.path.join(workdir, f"table1{suffix}.md")
+    with open(path, "w") as fh:
+        fh.write(table1_report.markdown(summary, p))
+    return path
 
 
 def write_partial_report(workdir: str, p: Protocol) -> str:
@@ -375,12 +382,7 @@ def write_partial_report(workdir: str, p: Protocol) -> str:
     pin_protocol(workdir, p)  # a DIR of another protocol is refused here too
     root = os.path.join(workdir, "pieces")
     summary = table1_report.summarize(root, p, table1_report.finished_seeds(root, p))
-    with open(os.path.join(workdir, "summary_partial.json"), "w") as fh:
-        json.dump(summary, fh, indent=1)
-    path = os.path.join(workdir, "table1_partial.md")
-    with open(path, "w") as fh:
-        fh.write(table1_report.markdown(summary, p))
-    return path
+    return write_tables(workdir, summary, p, "_partial")
 
 
 def main(argv: list[str] | None = None) -> None:

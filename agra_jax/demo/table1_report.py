@@ -92,8 +92,11 @@ def verdict(agra: dict, wam: dict, direction: int) -> str:
 
 def finished_seeds(root: str, p) -> list[int]:
     """The training seeds whose runs are finished (closed loop measured, their last piece) in every arm."""
-    done = lambda arm, seed: os.path.exists(os.path.join(root, f"{arm}_s{seed}", "closed_loop.json"))  # noqa: E731
-    return [seed for seed in p.seeds if all(done(arm, seed) for arm in ARMS)]
+
+    def finished(arm: str, seed: int) -> bool:
+        return os.path.exists(os.path.join(root, f"{arm}_s{seed}", "closed_loop.json"))
+
+    return [seed for seed in p.seeds if all(finished(arm, seed) for arm in ARMS)]
 
 
 def summarize(root: str, p, seeds: list[int] | None = None) -> dict:
