@@ -8,8 +8,11 @@ import pathlib
 import shutil
 from collections.abc import Callable
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from agra_jax.compile_cache import FAST_COMPILE
 from agra_jax.config.loader import load_config
 from agra_jax.policy import load_policy as _load_policy
 from agra_jax.policy import resolve_checkpoint
@@ -111,3 +114,21 @@ def once_per_run(tmp_path_factory, name: str, build: Callable[[str], object]):
                 raise
             result.write_text(json.dumps(value))
     return json.loads(result.read_text())
+
+
+def random_params_like(abstract, seed: int = 0):
+    """Random parameters in the tree of ``abstract`` (shapes and dtypes, e.g. ``jax.eval_shape`` of an init: nothing
+    compiled): norm scales around 1, every other weight 0.05 N(0, 1), so every input reaches the output."""
+    g = np.random.default_rng(seed)
+
+    def fill(path, leaf):
+        base = 1.0 if getattr(path[-1], "key", "") == "scale" else 0.0
+        return jnp.asarray(base + 0.05 * g.standard_normal(leaf.shape), leaf.dtype)
+
+    return jax.tree_util.tree_map_with_path(fill, abstract)
+
+
+def fast_jit(fn, *args, **jit_kwargs):
+    """``fn`` compiled for ``args`` without LLVM optimisation (``FAST_COMPILE``: the same maths, a compile several
+    times shorter)."""
+    return jax.jit(fn, **jit_kwargs).lower(*args).compile(FAST_COMPILE)

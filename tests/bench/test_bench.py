@@ -13,10 +13,9 @@ import sys
 import pytest
 
 from agra_jax.bench.common import summarize, time_calls
+from agra_jax.compile_cache import FAST_COMPILE as FAST
 from agra_jax.config.loader import apply_overrides
 from tests.helpers import demo_config
-
-FAST = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
 def _tiny_demo(**train):

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from agra_jax.compile_cache import FAST_COMPILE as FAST
 from agra_jax.convert.keymaps import torch_to_flax
 from agra_jax.convert.policy_keymap import action_dit_rules, bridge_rules
 from agra_jax.models.action_dit import ActionDiT
@@ -21,7 +22,6 @@ from tests.torch_helpers import randomize_, to_numpy
 torch = pytest.importorskip("torch")
 pytest.importorskip("diffusers")
 
-FAST = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 # No future tokens, 3 blocks, 3 heads of 10, a horizon shorter than the position table.
 CFG = ActionDiTConfig(

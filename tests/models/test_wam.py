@@ -14,25 +14,15 @@ from agra_jax.config.errors import ConfigError
 from agra_jax.models.bridge import Bridge
 from agra_jax.models.wam import abstract_params, compute_loss, draw_noise
 from agra_jax.models.wam_config import VARIANTS, variant, wam_config
+from tests.helpers import fast_jit, random_params_like
 
-# Tests compile many small graphs; LLVM's expensive passes dominate and buy nothing at this size.
-FAST = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+# Tests compile many small graphs with ``fast_jit``: LLVM's expensive passes dominate and buy nothing at this size.
 B, T, H, W = 2, 3, 6, 10
-
-
-def fast_jit(fn, *args, **kw):
-    return jax.jit(fn, **kw).lower(*args).compile(FAST)
 
 
 def random_params(cfg, seed=0):
     """Random parameters with the model's exact tree (from ``jax.eval_shape`` of the init)."""
-    g = np.random.default_rng(seed)
-
-    def fill(path, leaf):
-        base = 1.0 if getattr(path[-1], "key", "") == "scale" else 0.0
-        return jnp.asarray(base + 0.05 * g.standard_normal(leaf.shape), jnp.float32)
-
-    return jax.tree_util.tree_map_with_path(fill, abstract_params(cfg))
+    return random_params_like(abstract_params(cfg), seed)
 
 
 def make_batch(cfg, seed=0):

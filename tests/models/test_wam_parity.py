@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from agra_jax.compile_cache import FAST_COMPILE as FAST
 from agra_jax.convert.keymaps import KeyMapError
 from agra_jax.convert.policy_keymap import params_to_torch, torch_to_params
 from agra_jax.models.wam import compute_loss, draw_noise, sample_actions
@@ -20,7 +21,6 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("diffusers")
 
 B, T, H, W, L, DS, DA = 2, 3, 6, 10, 7, 5, 4  # non-square latent grid, padded state / action dims
-FAST = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}  # compile time
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -10,27 +10,7 @@ import numpy as np
 from agra_jax.models import vae as vae_lib
 from agra_jax.models.wam import compute_loss
 from agra_jax.training import mesh as mesh_lib
-from tests.helpers import build_demo_task, demo_config, rel_err
-
-FAST = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}  # as tests/models
-
-
-def _fast(fn, *args):
-    """``fn(*args)`` compiled without LLVM optimisation (the maths is the same; the compile several times shorter)."""
-    return jax.jit(fn).lower(*args).compile(FAST)(*args)
-
-
-def _random_params(task, seed: int = 0) -> dict:
-    """Random parameters in the task's exact tree (``jax.eval_shape`` of its init: nothing compiled); norm scales
-    around 1, every other weight small, so every input reaches the loss."""
-    g = np.random.default_rng(seed)
-    shapes = mesh_lib.unbox(jax.eval_shape(task.init_params, jax.random.PRNGKey(seed)))
-
-    def fill(path, x):
-        base = 1.0 if getattr(path[-1], "key", "") == "scale" else 0.0
-        return jax.device_put((base + 0.05 * g.standard_normal(x.shape)).astype(x.dtype))
-
-    return jax.tree_util.tree_map_with_path(fill, shapes)
+from tests.helpers import build_demo_task, demo_config, fast_jit, random_params_like, rel_err
 
 
 def test_head_only_stage_encodes_the_condition_frames_only(tmp_path):
@@ -38,24 +18,26 @@ def test_head_only_stage_encodes_the_condition_frames_only(tmp_path):
     task = build_demo_task(cfg, str(tmp_path))
     assert task.loss_cfg.pass_taps().keys() == {"action_cond"} and task.target is None
     assert task.cfg.agra and task.cfg.lambda_video > 0  # the parameters (checkpoint layout) are unchanged
-    params = _random_params(task)
+    params = random_params_like(mesh_lib.unbox(jax.eval_shape(task.init_params, jax.random.PRNGKey(0))))
     assert "agra_projector" in params
     frozen = mesh_lib.unbox(task.init_frozen())
     batch = next(task.data_iterator(3, 0, 1))
     assert "target_classes" not in batch
     rng = jax.random.PRNGKey(1)
-    loss, metrics = _fast(task.loss_fn, params, frozen, batch, rng)
+    loss, metrics = fast_jit(task.loss_fn, params, frozen, batch, rng)(params, frozen, batch, rng)
     assert set(metrics) == {"loss_action", "loss"}
 
     # The same loss from the latents of every frame: the future latents are never read.
-    inputs = _fast(task.model_inputs, frozen, batch)
+    inputs = fast_jit(task.model_inputs, frozen, batch)(frozen, batch)
     assert np.all(np.asarray(inputs["latents"][:, 1:]) == 0)
     pixels = np.asarray(batch["video"], np.float32) / 127.5 - 1.0
     vae = vae_lib.WanVAE(task.vae_cfg)
-    full = vae_lib.normalize(_fast(lambda v, x: vae.apply(v, x, method="encode"), {"params": frozen["vae"]}, pixels))
+    vae_vars = {"params": frozen["vae"]}
+    encode = fast_jit(lambda v, x: vae.apply(v, x, method="encode"), vae_vars, pixels)
+    full = vae_lib.normalize(encode(vae_vars, pixels))
     assert rel_err(inputs["latents"][:, :1], full[:, :1]) <= 1e-5  # the causal VAE's first latent frame
     inputs["latents"] = full
-    ref, _ = _fast(lambda p, x, r: compute_loss(task.loss_cfg, p, x, r), params, inputs, rng)
+    ref, _ = fast_jit(lambda p, x, r: compute_loss(task.loss_cfg, p, x, r), params, inputs, rng)(params, inputs, rng)
     assert rel_err(loss, ref) <= 1e-5
 
     joint = build_demo_task(demo_config(stage="joint"), str(tmp_path))
