@@ -132,3 +132,8 @@ def fast_jit(fn, *args, **jit_kwargs):
     """``fn`` compiled for ``args`` without LLVM optimisation (``FAST_COMPILE``: the same maths, a compile several
     times shorter)."""
     return jax.jit(fn, **jit_kwargs).lower(*args).compile(FAST_COMPILE)
+
+
+def filled_like(abstract, value: float):
+    """Device arrays of ``value`` in the shapes and dtypes of ``abstract`` (e.g. ``jax.eval_shape`` of an init)."""
+    return jax.tree_util.tree_map(lambda x: jax.device_put(np.full(x.shape, value, x.dtype)), abstract)

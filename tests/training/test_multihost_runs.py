@@ -154,22 +154,23 @@ class _Stalled(AssertionError):
     """A run still going after its bound: XLA:CPU's fake-device collectives deadlocked (docs/known_issues.md)."""
 
 
-# XLA:CPU failures of a healthy run on fake CPU devices (docs/known_issues.md), as a process's log shows them.
-XLA_CPU_FAILURES = {"heartbeats starved": "stopped sending heartbeats"}  # the coordination service, cold compile
+# The coordination service's line when a cold compile beside another job starved every heartbeat
+# (docs/known_issues.md): a healthy run's failure, like a stall.
+STARVED_HEARTBEATS = "stopped sending heartbeats"
 _STARTED: list[subprocess.Popen] = []  # the runs of the current phase (``_start`` records them)
 
 
-def _xla_cpu_failure(err: AssertionError) -> str | None:
+def _healthy_run_failure(err: AssertionError) -> str | None:
+    """``"stalled"`` / ``"heartbeats starved"`` when ``err`` is one of those, else ``None``."""
     if isinstance(err, _Stalled):
         return "stalled"
-    logs = "".join(_log(p) for p in _STARTED)
-    return next((name for name, sign in XLA_CPU_FAILURES.items() if sign in logs), None)
+    return "heartbeats starved" if any(STARVED_HEARTBEATS in _log(p) for p in _STARTED) else None
 
 
 def _phase(workdir: str, run):
     """``run(prefix)`` (``prefix``: of its log names), once more from a copy of ``workdir`` as it was if the first
-    attempt fails with an XLA:CPU failure of :data:`XLA_CPU_FAILURES` or a stall; any other failure, or a second
-    one, fails the test. A healthy phase takes ~2 min on the 2-core VM, however loaded."""
+    attempt stalls or its heartbeats starve; any other failure, or a second one, fails the test. A healthy phase
+    takes ~2 min on the 2-core VM, however loaded."""
     backup = f"{workdir}.before"
     shutil.rmtree(backup, ignore_errors=True)
     if os.path.exists(workdir):
@@ -179,14 +180,14 @@ def _phase(workdir: str, run):
         try:
             return run(f"{attempt}.")
         except AssertionError as err:
-            failure = _xla_cpu_failure(err)
+            failure = _healthy_run_failure(err)
             for proc in _STARTED:
                 if proc.poll() is None:
                     os.killpg(proc.pid, signal.SIGKILL)
                     proc.wait()
             if failure is None or attempt == 1:
                 raise
-            print(f"{workdir}: XLA:CPU failure ({failure}, docs/known_issues.md): the phase once more")
+            print(f"{workdir}: {failure} (docs/known_issues.md): the phase once more")
             shutil.rmtree(workdir, ignore_errors=True)
             if os.path.exists(backup):
                 shutil.copytree(backup, workdir)

@@ -12,7 +12,7 @@ import pytest
 
 from agra_jax.config.errors import ConfigError
 from agra_jax.training import mesh as mesh_lib
-from tests.helpers import build_demo_task, demo_config
+from tests.helpers import build_demo_task, demo_config, filled_like
 
 CASES = [  # (stage, variant, train.video_only_agra) -> loss terms besides "loss"
     ("video_only", "agra_l8", False, {"loss_video"}),
@@ -73,11 +73,6 @@ class _State:
         return dataclasses.replace(self, **kw)
 
 
-def _filled(tree, value: float):
-    """Arrays of ``value`` in the shapes and dtypes of ``tree`` (abstract or boxed): no init compiled."""
-    return jax.tree_util.tree_map(lambda x: jax.device_put(np.full(x.shape, value, x.dtype)), mesh_lib.unbox(tree))
-
-
 @pytest.mark.parametrize("name,shared", [("wam", None), ("agra_l8", False)])  # per-tap: unlike stage 1's bridge
 def test_one_stage1_checkpoint_seeds_every_variant(workdir, monkeypatch, name, shared):
     """A ``video_only`` checkpoint passes on its video DiT only: the joint run's bridge and action DiT (any layout,
@@ -86,7 +81,7 @@ def test_one_stage1_checkpoint_seeds_every_variant(workdir, monkeypatch, name, s
     from agra_jax.training.frozen import load_initial_params
 
     stage1 = _task(workdir, "video_only", "wam")
-    s1 = _filled(jax.eval_shape(stage1.init_params, jax.random.PRNGKey(5)), 0.25)
+    s1 = filled_like(mesh_lib.unbox(jax.eval_shape(stage1.init_params, jax.random.PRNGKey(5))), 0.25)
     assert set(s1) == {"video_dit", "bridge", "action_dit"}
     saved = stage1.config.to_dict()
     monkeypatch.setattr(frozen, "restore_params", lambda path: (s1, saved, {}))
@@ -98,7 +93,7 @@ def test_one_stage1_checkpoint_seeds_every_variant(workdir, monkeypatch, name, s
     task = build_demo_task(cfg, workdir)
     # this run's own init (any values other than the checkpoint's: only where each group comes from matters)
     shapes = mesh_lib.unbox(jax.eval_shape(task.init_params, jax.random.PRNGKey(0)))
-    params = {group: _filled(tree, 0.5 + i) for i, (group, tree) in enumerate(shapes.items())}
+    params = {group: filled_like(tree, 0.5 + i) for i, (group, tree) in enumerate(shapes.items())}
     loaded = load_initial_params(task, _State(params)).params
     assert all(np.all(np.asarray(x) == 0.25) for x in jax.tree_util.tree_leaves(loaded["video_dit"]))
     for group in set(params) - {"video_dit"}:

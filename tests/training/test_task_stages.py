@@ -10,7 +10,7 @@ import numpy as np
 from agra_jax.models import vae as vae_lib
 from agra_jax.models.wam import compute_loss
 from agra_jax.training import mesh as mesh_lib
-from tests.helpers import build_demo_task, demo_config, fast_jit, random_params_like, rel_err
+from tests.helpers import build_demo_task, demo_config, fast_jit, filled_like, random_params_like, rel_err
 
 
 def test_head_only_stage_encodes_the_condition_frames_only(tmp_path):
@@ -58,8 +58,7 @@ def test_earlier_stage_checkpoint_wins_over_the_base_video_weights(tmp_path, mon
     cfg.init.checkpoint = str(tmp_path / "stage2" / "600")
     task = build_demo_task(cfg, str(tmp_path))
     shapes = mesh_lib.unbox(jax.eval_shape(task.init_params, jax.random.PRNGKey(0)))  # no init compiled
-    params = jax.tree_util.tree_map(lambda x: jax.device_put(np.zeros(x.shape, x.dtype)), shapes)  # own init
-    stage2 = jax.tree_util.tree_map(lambda x: jax.device_put(np.full(x.shape, 0.5, x.dtype)), shapes)
+    params, stage2 = filled_like(shapes, 0.0), filled_like(shapes, 0.5)  # this run's own init, the checkpoint
     monkeypatch.setattr(frozen, "restore_params", lambda path: (stage2, {}, {}))
 
     @dataclasses.dataclass
