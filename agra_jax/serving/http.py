@@ -5,7 +5,7 @@
 
 Errors are ``{"error": message}`` with 400 (malformed), 401 (API key), 404, 408 (body not in within
 ``read_timeout``), 413 (over ``max_bytes``, ``max_elements`` or ``max_batch``), 500
-(e.g. non-finite actions) or 503 (``max_connections`` open). ``workers`` threads serve the connections; a
+(e.g. non-finite actions) or 503 (``max_connections`` open for 0.25 s). ``workers`` threads serve the connections; a
 connection silent for ``read_timeout`` seconds is closed.
 """
 
@@ -27,6 +27,9 @@ log = logging.getLogger("agra_jax.serve")
 CHUNK = 1 << 16
 UNAUTHORIZED = "missing or wrong 'Authorization: Api-Key <key>' header"
 LINGER_S = 2.0  # after refusing a body unread: drain (and discard) it this long so the client reads the answer
+# a full server waits this long for a slot before answering 503: a client that reads its answer and reconnects at
+# once (one request per connection, as urllib does) must not race the closing of its previous connection
+SLOT_GRACE_S = 0.25
 
 
 def _busy_response(message: str) -> bytes:
@@ -52,7 +55,7 @@ class HTTPPolicyServer(HTTPServer):
         return self.server_address[1]
 
     def process_request(self, request, client_address) -> None:
-        if not self.slots.acquire(blocking=False):
+        if not self.slots.acquire(timeout=SLOT_GRACE_S):
             request.settimeout(1.0)
             try:
                 request.sendall(_busy_response(f"server busy: {self.limits.max_connections} connections open"))

@@ -183,7 +183,8 @@ def test_connection_pool_and_read_timeouts(demo_checkpoint):
         t0 = time.monotonic()
         assert _read_all(idle) == b"" and time.monotonic() - t0 < 5  # closed after read_timeout of silence
         idle.close()
-        assert client.health() == {"ok": True}
+        for _ in range(40):  # one connection per request, reconnecting at once: never refused by its own last one
+            assert client.health() == {"ok": True}
         with socket.create_connection(("127.0.0.1", server.port), timeout=30) as slow:  # a body that stalls
             slow.sendall(b"POST /infer HTTP/1.1\r\nHost: x\r\nContent-Length: 100\r\n\r\n" + b"\x80" * 10)
             reply = _read_all(slow)
