@@ -35,8 +35,10 @@ def test_vae_of_another_width_names_the_first_tensor(tmp_path):
     wide = diffusers.AutoencoderKLWan(base_dim=8, dim_mult=[1, 2, 4, 4], num_res_blocks=2, attn_scales=[],
                                       temperal_downsample=[False, True, True])  # fmt: skip
     wide.save_pretrained(tmp_path / "vae")
-    want = (rf"init.vae={tmp_path / 'vae'} does not match the configured architecture: first mismatching tensor "
-            r"\['decoder'\].* has shape \(.*\) in the file, \(.*\) in the configured")
+    want = (
+        rf"init.vae={tmp_path / 'vae'} does not match the configured architecture: first mismatching tensor "
+        r"\['decoder'\].* has shape \(.*\) in the file, \(.*\) in the configured"
+    )
     with pytest.raises(ConfigError, match=want):
         vae_params(vae_init_config(str(tmp_path / "vae")), MICRO)
 
