@@ -14,6 +14,8 @@ import jax
 # XLA options for programs whose run time does not matter (one-shot random inits, CPU tests):
 # backend optimisation off. The micro VAE's random init compiles in 5.8 s instead of 32.7 s.
 FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+# The same options as ``XLA_FLAGS`` words, for every program of a process (the test suite and its subprocesses).
+FAST_COMPILE_FLAGS = " ".join(f"--{k}={str(v).lower()}" for k, v in FAST_COMPILE.items())
 DEFAULT_DIR = os.path.join(os.path.expanduser("~"), ".cache", "agra_jax", "xla")
 _OFF = ("", "0", "off", "none", "false")
 

@@ -1,8 +1,16 @@
-"""Test setup: 8 fake CPU devices for sharding tests, fp32 matmuls, shared helpers."""
+"""Test setup: 8 fake CPU devices for sharding tests, LLVM optimisation off, fp32 matmuls, shared helpers."""
 
+import fcntl
 import os
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8")
+from agra_jax.compile_cache import FAST_COMPILE_FLAGS
+
+# LLVM optimisation off for every program the suite and its subprocesses compile (``tests.helpers.xla_flags``):
+# the same HLO, so the same maths; compiles about half as long, and these programs are small. The suite's
+# cold time fell by a third (docs/performance.md). ``AGRA_TEST_FULL_OPT=1``: XLA's default optimisation instead.
+FLAGS = "" if os.environ.get("AGRA_TEST_FULL_OPT") == "1" else FAST_COMPILE_FLAGS
+os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count=8 {FLAGS}".strip())
+os.environ.setdefault("AGRA_TEST_XLA_FLAGS", FLAGS)
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -10,7 +18,8 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from tests.helpers import build_demo_task, demo_config  # noqa: E402
+from agra_jax.training.loop import train  # noqa: E402
+from tests.helpers import build_demo_task, demo_config, once_per_run  # noqa: E402
 
 jax.config.update("jax_default_matmul_precision", "highest")
 # One persistent XLA cache for the whole test session (and its subprocesses): identical programs
@@ -30,10 +39,48 @@ def rng():
 
 @pytest.fixture(scope="session")
 def demo_checkpoint(tmp_path_factory):
-    """A workdir with a tiny trained toy-world checkpoint (shared by export/diagnostics/serve tests)."""
-    from agra_jax.training.loop import train
+    """A workdir with a tiny trained toy-world checkpoint (shared by export/diagnostics/serve tests; trained once
+    per test run, read-only to the tests)."""
 
-    workdir = str(tmp_path_factory.mktemp("demo_run"))
-    cfg = demo_config()
-    train(cfg, workdir, build_demo_task(cfg, workdir))
-    return workdir
+    def build(workdir: str) -> str:
+        cfg = demo_config()
+        train(cfg, workdir, build_demo_task(cfg, workdir))
+        return workdir
+
+    return once_per_run(tmp_path_factory, "demo_run", build)
+
+
+@pytest.fixture
+def one_cli_test_at_a_time(tmp_path_factory):
+    """The two heaviest CLI tests (several training processes each) never overlap, whichever xdist workers run
+    them: CI once aborted the 2-process run while they shared 2 cores. ``pytest_collection_modifyitems`` puts them
+    on one worker, so neither waits here. (``--dist loadgroup`` cannot do this: pytest-xdist 3.8 renames node ids
+    through an attribute pytest 9.2 no longer reads.)"""
+    root = tmp_path_factory.getbasetemp()
+    root = root.parent if os.environ.get("PYTEST_XDIST_WORKER") else root  # shared by the workers
+    with open(root / "cli_training.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield
+
+
+def pytest_collection_modifyitems(config, items):
+    """The order for ``-n N``: xdist's load scheduling gives worker ``k`` the ``k``-th block of
+    ``len(items) // N // 4`` tests, then the rest in order as workers ask for more. The ``slow`` tests head those
+    first blocks, dealt in turn from worker 1, so every worker starts on them and none is left alone with one at
+    the end; the ones holding ``one_cli_test_at_a_time`` all head worker 0's block, so neither waits for the other.
+    One worker: the collection order."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    slow = [item for item in items if item.get_closest_marker("slow")]
+    if workers < 2 or not slow:
+        return
+    exclusive = [item for item in slow if "one_cli_test_at_a_time" in item.fixturenames]
+    heads: list[list] = [exclusive] + [[] for _ in range(workers - 1)]
+    for i, item in enumerate(item for item in slow if item not in exclusive):
+        heads[(i + 1) % workers].append(item)
+    rest = iter([item for item in items if not item.get_closest_marker("slow")])
+    block = max(len(items) // workers // 4, 2)
+    order, overflow = [], []
+    for head in heads:
+        order += head[:block] + [next(rest) for _ in range(block - len(head[:block]))]
+        overflow += head[block:]
+    items[:] = order + overflow + list(rest)

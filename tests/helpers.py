@@ -128,6 +128,13 @@ def random_params_like(abstract, seed: int = 0):
     return jax.tree_util.tree_map_with_path(fill, abstract)
 
 
+def xla_flags(devices: int, *extra: str) -> str:
+    """``XLA_FLAGS`` for a subprocess: ``devices`` fake CPU devices, the suite's compile options
+    (``tests/conftest.py``), and ``extra`` flags."""
+    words = [f"--xla_force_host_platform_device_count={devices}", os.environ.get("AGRA_TEST_XLA_FLAGS", ""), *extra]
+    return " ".join(filter(None, words))
+
+
 def fast_jit(fn, *args, **jit_kwargs):
     """``fn`` compiled for ``args`` without LLVM optimisation (``FAST_COMPILE``: the same maths, a compile several
     times shorter)."""

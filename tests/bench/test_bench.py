@@ -44,6 +44,7 @@ def test_overrides_parse_types_and_name_bad_fields():
         apply_overrides(cfg, ["--config.train.batch_size"])
 
 
+@pytest.mark.slow
 def test_compare_torch_same_loss_and_speedup_line():
     from agra_jax.bench.compare_torch import compare_torch, format_compare
 

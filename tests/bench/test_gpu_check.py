@@ -10,7 +10,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from agra_jax.bench.synthetic import SMOKE_OVERRIDES
+from tests.helpers import xla_flags
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -40,7 +43,7 @@ def _env(blocked: Path | None = None) -> dict[str, str]:
         blocked.mkdir(exist_ok=True)
         (blocked / "sitecustomize.py").write_text(BLOCKER)
         path = f"{blocked}{os.pathsep}{path}"
-    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="", PYTHONPATH=path)
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=xla_flags(1), PYTHONPATH=path)
     if os.environ.get("AGRA_TEST_XLA_CACHE"):
         env["AGRA_JAX_CACHE_DIR"] = os.path.abspath(os.environ["AGRA_TEST_XLA_CACHE"])
     return env
@@ -50,6 +53,7 @@ def _timing(t: dict) -> None:
     assert 0 < t["min_s"] <= t["median_s"] <= t["p90_s"] and len(t["times"]) >= 1
 
 
+@pytest.mark.slow
 def test_gpu_check_smoke_writes_every_section(tmp_path):
     """The train, memory (budget, compiled memory, buffers) and infer paths, with the blocked packages."""
     out = tmp_path / "out"

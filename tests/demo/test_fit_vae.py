@@ -9,6 +9,7 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from agra_jax.convert.export import export_vae
 from agra_jax.demo.fit_vae import FOREGROUND, MICRO_VAE, expert_clips, fit, standardize
@@ -18,6 +19,7 @@ from agra_jax.training.frozen import vae_params
 from tests.helpers import rel_err, vae_init_config
 
 
+@pytest.mark.slow
 def test_fit_standardize_and_load(tmp_path):
     cfg = vae_lib.vae_config("micro")
     episodes = expert_clips(2, seed=3, height=32, width=48)

@@ -44,6 +44,7 @@ def test_windows_pad_with_the_last_action_and_mask_it():
     assert mask[-1].tolist() == [True] + [False] * 15 and mask[0].all()
 
 
+@pytest.mark.slow
 def test_training_lowers_the_loss_and_rolls_out():
     args = parser().parse_args(["--episodes=2", "--steps=40", "--eval_episodes=1", "--execute=16"])
     assert isinstance(args, argparse.Namespace)

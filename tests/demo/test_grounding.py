@@ -4,6 +4,7 @@ carry nothing, and it runs on a trained demo checkpoint (one accuracy per video-
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from agra_jax.demo import grounding
 from tests.helpers import demo_policy
@@ -32,6 +33,7 @@ def test_token_index_row_major():
     assert grounding.token_index((0.3, 0.3), (4, 6)) == 1 * 6 + 1
 
 
+@pytest.mark.slow
 def test_probe_runs_on_the_demo_checkpoint(demo_checkpoint):
     policy = demo_policy(demo_checkpoint)
     report = grounding.probe(policy, train_scenes=12, test_scenes=6)

@@ -26,7 +26,7 @@ from agra_jax.toyworld.env import ToyWorldEnv
 from agra_jax.toyworld.expert import expert_episode
 from agra_jax.training.frozen import vae_params
 from agra_jax.training.weights import check_architecture, load_weights
-from tests.helpers import config_file, vae_init_config
+from tests.helpers import config_file, vae_init_config, xla_flags
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 SIGMAS = (0.3, 0.6, 0.9)
@@ -132,7 +132,7 @@ def test_pretrain_command_sets_demo_config_fields():
 def test_pretrain_writes_a_video_dit_the_demo_loads(tmp_path, monkeypatch):
     """The tool end to end at 2 steps: train (video_only), export, provenance; the result loads as
     ``init.video_dit`` with the demo's architecture."""
-    monkeypatch.setenv("XLA_FLAGS", "")  # the subprocesses run on one CPU device, not the suite's 8 fake ones
+    monkeypatch.setenv("XLA_FLAGS", xla_flags(1))  # the subprocesses run on one CPU device, not the suite's 8
     cache = os.path.abspath(os.environ.get("AGRA_TEST_XLA_CACHE", str(tmp_path / "xla")))
     out = str(tmp_path / "micro_cosmos")
     extra = ["--config.train.fast_compile=True", "--config.train.batch_size=2", "--config.train.tensorboard=False"]

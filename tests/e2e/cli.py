@@ -10,7 +10,7 @@ import sys
 import time
 import urllib.request
 
-from tests.helpers import REPO
+from tests.helpers import REPO, xla_flags
 
 
 def xla_cache() -> str:
@@ -21,12 +21,9 @@ def xla_cache() -> str:
 def env() -> dict[str, str]:
     out = dict(os.environ)
     out["PYTHONPATH"] = os.pathsep.join(filter(None, (str(REPO), out.get("PYTHONPATH", ""))))
-    # one device; LLVM optimisation off for every program (train.fast_compile's options, here also for the policy,
-    # eval, bench and demo tools): these runs check that commands work, not how fast they run
-    out["XLA_FLAGS"] = (
-        "--xla_force_host_platform_device_count=1 --xla_backend_optimization_level=0"
-        " --xla_llvm_disable_expensive_passes=true"
-    )
+    # one device and the suite's compile options (LLVM optimisation off, also for the policy, eval, bench and demo
+    # tools): these runs check that commands work, not how fast they run
+    out["XLA_FLAGS"] = xla_flags(1)
     out["JAX_PLATFORMS"] = "cpu"
     out["JAX_COMPILATION_CACHE_DIR"] = out["AGRA_JAX_CACHE_DIR"] = xla_cache()  # serve/eval: jax's own; bench: ours
     out["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"

@@ -162,6 +162,7 @@ def test_original_format_parity(reference, tmp_path):
     _check(module, variables, video, latents, ref)
 
 
+@pytest.mark.slow
 def test_bf16_default_and_strict_loading(reference, tmp_path):
     from safetensors.torch import save_file
 

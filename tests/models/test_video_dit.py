@@ -199,6 +199,7 @@ def test_full_size_parameter_count():
     assert shapes["blocks"]["block"]["attn1"]["to_q"]["kernel"].shape == (28, 2048, 2048)
 
 
+@pytest.mark.slow
 def test_sharded_forward_equals_unsharded():
     from jax.sharding import NamedSharding, PartitionSpec
 
@@ -252,6 +253,7 @@ def test_bad_inputs_fail_clearly():
         video_dit_config("tiny", num_blocks=3)
 
 
+@pytest.mark.slow
 def test_bf16_compute_keeps_fp32_islands():
     cfg = video_dit_config("tiny", dtype="bfloat16", remat="save_attn")
     model, variables = init_video_dit(cfg, jax.random.PRNGKey(0))

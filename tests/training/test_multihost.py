@@ -15,6 +15,7 @@ import jax
 import pytest
 
 from agra_jax.training import multihost
+from tests.helpers import xla_flags
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -155,7 +156,7 @@ def test_two_processes_agree_time_out_by_name_and_stall_out(tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=xla_flags(1))
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [REPO, env.get("PYTHONPATH")]))
     logs = [open(tmp_path / f"p{i}.log", "w+") for i in range(2)]
     procs = [

@@ -28,6 +28,8 @@ import time
 import numpy as np
 import pytest
 
+from tests.helpers import xla_flags
+
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 NUM_STEPS = 5  # room after a SIGTERM stop at step 2 or 3 for a resumed step before the kill
 # The README's command (launch/local.sh 2 1 ... tiny, data=2) shrunk to a test: fewer episodes, one split.
@@ -60,11 +62,11 @@ def _start(workdir: str, log_name: str, nproc: int, heartbeat_s: int = 300) -> s
     args = [*ARGS, f"--workdir={workdir}", f"--config.train.compilation_cache={cache}"]
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHON=sys.executable, AGRA_HEARTBEAT_TIMEOUT_S=str(heartbeat_s))
     if nproc > 1:
-        env["XLA_FLAGS"] = ""  # launch/local.sh sets the device count and the timeouts
+        env["XLA_FLAGS"] = os.environ.get("AGRA_TEST_XLA_FLAGS", "")  # launch/local.sh adds devices and timeouts
         cmd = ["bash", "launch/local.sh", str(nproc), "1", *args]
     else:
         timeouts = "--xla_cpu_collective_timeout_seconds=1800 --xla_cpu_collective_call_terminate_timeout_seconds=1800"
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count=8 {timeouts}"
+        env["XLA_FLAGS"] = xla_flags(8, timeouts)
         cmd = [sys.executable, "-m", "agra_jax.train", *args, "--config.mesh.data=8"]  # 8 devices, data-parallel
     log = open(os.path.join(os.path.dirname(workdir), log_name), "w")  # a file: an unread pipe would block
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
@@ -204,19 +206,6 @@ def _run_to_the_end(workdir: str, log_name: str, nproc: int, stall_s: int = 420)
         raise _Stalled(f"{workdir}: stalled ({stall_s} s)\n{_tail(proc)}") from None
     assert code == 0, _tail(proc)
     return proc
-
-
-@pytest.fixture
-def one_cli_test_at_a_time(tmp_path_factory):
-    """Never alongside the other multi-process CLI tests, whichever xdist workers run them (the lock file of
-    tests/training/test_train_demo.py)."""
-    import fcntl
-
-    root = tmp_path_factory.getbasetemp()
-    root = root.parent if os.environ.get("PYTEST_XDIST_WORKER") else root  # shared by the workers
-    with open(root / "cli_training.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        yield
 
 
 def _steps(workdir: str) -> list[int]:

@@ -18,7 +18,7 @@ from agra_jax.config.errors import ConfigChangedError
 from agra_jax.data.normalize import load_stats, save_stats
 from agra_jax.training.fingerprints import run_fingerprints
 from agra_jax.training.resume import check_resume
-from tests.helpers import REPO, config_file, demo_config
+from tests.helpers import REPO, config_file, demo_config, xla_flags
 
 # tests.helpers.demo_config() (the demo_checkpoint fixture's run) as command-line flags
 SAME_RUN = ("--config.toyworld.episodes=6", "--config.toyworld.eval_episodes=1", "--config.train.num_steps=4",
@@ -47,7 +47,7 @@ def test_same_run_and_longer_run_resume(rerun):
 
 
 def test_changed_config_stops_the_cli_before_the_first_step(rerun):
-    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=xla_flags(2))
     run = subprocess.run(
         [sys.executable, "-m", "agra_jax.train", "--config=configs/demo.py", f"--workdir={rerun}", *SAME_RUN,
          "--config.model.lambda_agra=0.5", "--config.optim.action_lr=0.01"],

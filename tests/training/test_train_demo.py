@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from tests.helpers import demo_config
+from tests.helpers import demo_config, xla_flags
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -52,6 +52,7 @@ def test_closed_loop_evaluation_report(demo_checkpoint, tmp_path):
     assert np.isfinite(split["image_reliance"]) and split["noise_change"] > 0
 
 
+@pytest.mark.slow
 def test_stop_and_resume_equals_uninterrupted(tmp_path, demo_checkpoint):
     a = str(tmp_path / "a")
     assert _train(a, stop_after=2)["final_step"] == 2
@@ -59,6 +60,7 @@ def test_stop_and_resume_equals_uninterrupted(tmp_path, demo_checkpoint):
     assert _losses(a) == _losses(demo_checkpoint)  # bit for bit, data iterator included
 
 
+@pytest.mark.slow
 def test_sharded_equals_unsharded(tmp_path, demo_checkpoint):
     from agra_jax.training.loop import train
     from tests.helpers import build_demo_task
@@ -79,7 +81,7 @@ def _cli(workdir, *extra, devices=2):
     env = dict(
         os.environ,
         JAX_PLATFORMS="cpu",
-        XLA_FLAGS=f"--xla_force_host_platform_device_count={devices} {timeouts}",
+        XLA_FLAGS=xla_flags(devices, timeouts),
         PYTHON=sys.executable,
     )
     args = [
@@ -133,21 +135,6 @@ def _wait_for(path, proc, timeout=600):
             proc.kill()
             raise AssertionError(f"timed out waiting for {path}")
         time.sleep(0.2)
-
-
-@pytest.fixture
-def one_cli_test_at_a_time(tmp_path_factory):
-    """The two heaviest CLI tests (several training processes each) never overlap, whichever xdist
-    workers run them (CI once aborted the 2-process run while they shared 2 cores; the cause was not
-    visible in its log, hence also the per-process ``_tail``). (``--dist loadgroup`` cannot
-    do this: pytest-xdist 3.8 renames node ids through an attribute pytest 9.2 no longer reads.)"""
-    import fcntl
-
-    root = tmp_path_factory.getbasetemp()
-    root = root.parent if os.environ.get("PYTEST_XDIST_WORKER") else root  # shared by the workers
-    with open(root / "cli_training.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        yield
 
 
 @pytest.mark.slow

@@ -229,6 +229,7 @@ def test_checkpoint_restores_onto_another_mesh(tmp_path):
     assert s == {"action": {"mean": [0.5]}}
 
 
+@pytest.mark.slow
 def test_video_dit_flops_match_xla_cost_analysis():
     from agra_jax.models.video_dit import init_video_dit
     from agra_jax.models.video_dit_config import video_dit_config
