@@ -5,10 +5,12 @@ import os
 
 from agra_jax.compile_cache import FAST_COMPILE_FLAGS
 
-# LLVM optimisation off for every program the suite and its subprocesses compile (``tests.helpers.xla_flags``):
-# the same HLO, so the same maths; compiles about half as long, and these programs are small. The suite's
-# cold time fell by a third (docs/performance.md). ``AGRA_TEST_FULL_OPT=1``: XLA's default optimisation instead.
-FLAGS = "" if os.environ.get("AGRA_TEST_FULL_OPT") == "1" else FAST_COMPILE_FLAGS
+# For every program the suite and its subprocesses compile (``tests.helpers.xla_flags``): LLVM optimisation off
+# and XLA:CPU's older loop emitters instead of its MLIR fusion emitters (a flag of jax 0.10's XLA:CPU, so here and
+# not in ``FAST_COMPILE``, which GPU runs also use). The same HLO, so the same maths, compiled 2-3x faster; these
+# programs are small (docs/performance.md). ``AGRA_TEST_FULL_OPT=1``: XLA's defaults instead.
+SUITE_FLAGS = f"{FAST_COMPILE_FLAGS} --xla_cpu_use_fusion_emitters=false"
+FLAGS = "" if os.environ.get("AGRA_TEST_FULL_OPT") == "1" else SUITE_FLAGS
 os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count=8 {FLAGS}".strip())
 os.environ.setdefault("AGRA_TEST_XLA_FLAGS", FLAGS)
 os.environ.setdefault("JAX_PLATFORMS", "cpu")

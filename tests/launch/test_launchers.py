@@ -15,7 +15,8 @@ REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 
 # A stand-in for `python -m agra_jax.train ...`: records its start and any SIGTERM in $STUB_DIR, exits 0 on
 # SIGTERM (as the training loop does after its checkpoint), and otherwise runs until killed, or for
-# $STUB_FAIL_AFTER seconds then exits 7 when its --process_id is $STUB_FAIL_ID.
+# $STUB_FAIL_AFTER seconds then exits 7 when its --process_id is $STUB_FAIL_ID. Not killed, it ends after at least
+# 60 s and records that in $STUB_DIR/ran_out.
 TRAINER = r"""#!/usr/bin/env bash
 id=0
 for a in "$@"; do case "$a" in --process_id=*) id="${a#*=}";; esac; done
@@ -23,6 +24,7 @@ trap 'echo "$id" >> "$STUB_DIR/got_term"; exit 0' TERM
 echo "$id" >> "$STUB_DIR/started"
 if [ "${STUB_FAIL_ID:-x}" = "$id" ]; then sleep "${STUB_FAIL_AFTER:-1}"; exit 7; fi
 for _ in $(seq 600); do sleep 0.1; done
+echo "$id" >> "$STUB_DIR/ran_out"
 """
 
 
@@ -107,9 +109,11 @@ def test_local_sh_fails_the_job_when_one_process_fails(stubs):
     env.update(STUB_FAIL_ID="1", STUB_FAIL_AFTER="1", AGRA_PEER_GRACE_S="1")
     t0 = time.time()
     proc = _launch(["bash", "launch/local.sh", "2", "1", "--workdir=/w"], env)
-    out, _ = proc.communicate(timeout=30)
+    out, _ = proc.communicate(timeout=120)
     assert proc.returncode == 7, out  # the failed process's code
-    assert time.time() - t0 < 15, out  # 1 s to fail + 1 s grace, not the survivor's 60 s
+    assert _records(root, "ran_out") == [], out  # the survivor was killed after the 1 s grace
+    # 1 s to fail + 1 s grace, not the survivor's 60 s (CI's load once stretched the start-up to 30 s)
+    assert time.time() - t0 < 60, out
     assert "process 1 exited with code 7" in out and "killing the processes still running" in out, out
 
 
