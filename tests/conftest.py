@@ -3,13 +3,17 @@
 import fcntl
 import os
 
+import jaxlib
+
 from agra_jax.compile_cache import FAST_COMPILE_FLAGS
 
 # For every program the suite and its subprocesses compile (``tests.helpers.xla_flags``): LLVM optimisation off
-# and XLA:CPU's older loop emitters instead of its MLIR fusion emitters (a flag of jax 0.10's XLA:CPU, so here and
-# not in ``FAST_COMPILE``, which GPU runs also use). The same HLO, so the same maths, compiled 2-3x faster; these
-# programs are small (docs/performance.md). ``AGRA_TEST_FULL_OPT=1``: XLA's defaults instead.
-SUITE_FLAGS = f"{FAST_COMPILE_FLAGS} --xla_cpu_use_fusion_emitters=false"
+# and XLA:CPU's older loop emitters instead of its MLIR fusion emitters. The same HLO, so the same maths, compiled
+# 2-3x faster; these programs are small (docs/performance.md). ``AGRA_TEST_FULL_OPT=1``: XLA's defaults instead.
+# The emitter flag is jaxlib 0.10's (measured there; XLA aborts on a flag it does not know), so only there, and not
+# in ``FAST_COMPILE``, which GPU runs also use.
+LOOP_EMITTERS = "--xla_cpu_use_fusion_emitters=false" if jaxlib.__version__.startswith("0.10.") else ""
+SUITE_FLAGS = f"{FAST_COMPILE_FLAGS} {LOOP_EMITTERS}".strip()
 FLAGS = "" if os.environ.get("AGRA_TEST_FULL_OPT") == "1" else SUITE_FLAGS
 os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count=8 {FLAGS}".strip())
 os.environ.setdefault("AGRA_TEST_XLA_FLAGS", FLAGS)
