@@ -1,6 +1,7 @@
 """Test setup: 8 fake CPU devices for sharding tests, LLVM optimisation off, fp32 matmuls, shared helpers."""
 
 import fcntl
+import itertools
 import os
 
 import jaxlib
@@ -87,6 +88,6 @@ def pytest_collection_modifyitems(config, items):
     block = max(len(items) // workers // 4, 2)
     order, overflow = [], []
     for head in heads:
-        order += head[:block] + [next(rest) for _ in range(block - len(head[:block]))]
+        order += head[:block] + list(itertools.islice(rest, block - len(head[:block])))  # rest may run out
         overflow += head[block:]
     items[:] = order + overflow + list(rest)
