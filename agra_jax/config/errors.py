@@ -19,3 +19,8 @@ class ConfigChangedError(ConfigError):
 
 class InputChangedError(ConfigError):
     """A weights / cache / stats file differs from the one a checkpoint was trained with (the message names it)."""
+
+
+class FaultError(RuntimeError):
+    """A fault the user must act on, not a bad input: no intact checkpoint left, a full disk. Entry points
+    end it in one paragraph with exit code 3 (bad input, a :class:`ConfigError`, exits 2)."""
