@@ -4,7 +4,9 @@ v2.x: ``data/chunk-XXX/episode_XXXXXX.parquet`` per episode, ``videos/chunk-XXX/
 ``meta/episodes.jsonl`` + ``meta/tasks.jsonl``. v3.0: packed ``data/chunk-XXX/file-YYY.parquet`` and
 ``videos/<key>/chunk-XXX/file-YYY.mp4``, ``meta/episodes/**.parquet`` (data file, ``videos/<key>/from_timestamp``)
 and ``meta/tasks.parquet``. Paths come from ``info.json``'s ``data_path``/``video_path`` templates.
-Frames are found by timestamp (``timestamp`` column, plus the episode's ``from_timestamp`` in v3).
+Frames are found by timestamp (``timestamp`` column, plus the episode's ``from_timestamp`` in v3). Image-stored
+sets (``use_videos=False``: the camera feature's dtype ``"image"``, no ``videos/``) hold frame ``t`` in row ``t`` of
+the episode's parquet rows, decoded by :mod:`agra_jax.data.images`.
 
 GR00T: ``modality.json`` maps ``state.<k>``/``action.<k>`` to ``[start, end)`` slices of the concatenated
 ``observation.state``/``action`` (``original_key`` may name another column), ``video.<k>`` to an
@@ -22,6 +24,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from agra_jax.data.config import DataError, SourceConfig
+from agra_jax.data.images import decode_image, episode_rows, read_cells
 from agra_jax.data.sources.base import LowDim, Source, check_array
 from agra_jax.data.video import decode_at
 
@@ -69,6 +72,7 @@ class LeRobotSource(Source):
         self.modality = _read_json(mod_path) if os.path.exists(mod_path) else None
         self._where_meta = f"{meta}/info.json" + (" / modality.json" if self.modality else "")
         self.video_key = self._resolve_video_key(cfg.video_key)
+        self.image_stored = self.features[self.video_key]["dtype"] == "image"
         self.state_spec = self._spec("state", "observation.state", cfg.state_keys)
         self.action_spec = self._spec("action", "action", cfg.action_keys)
         self.state_dim = sum(e - s for _, s, e, _ in self.state_spec)
@@ -91,12 +95,12 @@ class LeRobotSource(Source):
 
     # ---- metadata -------------------------------------------------------------------------------------
     def _resolve_video_key(self, key: str) -> str:
-        video_keys = [k for k, f in self.features.items() if f.get("dtype") == "video"]
+        video_keys = [k for k, f in self.features.items() if f.get("dtype") in ("video", "image")]
         if key.startswith("video.") and self.modality and key[6:] in self.modality.get("video", {}):
             key = self.modality["video"][key[6:]].get("original_key", f"observation.images.{key[6:]}")
         key = key or (video_keys[0] if video_keys else "")
         if key not in video_keys:
-            raise DataError(f"{self._where_meta}: video key {key!r} is not a video feature; have {video_keys}")
+            raise DataError(f"{self._where_meta}: video key {key!r} is not a video or image feature; have {video_keys}")
         return key
 
     def _spec(self, group: str, default_col: str, keys: tuple[str, ...]) -> list[tuple[str, int, int, str]]:
@@ -234,12 +238,39 @@ class LeRobotSource(Source):
             raise DataError(f"{where}: {self.language_key} values {unknown[:5]} not in the tasks table")
         instruction = np.array([self.tasks[int(i)] for i in lang], dtype=object)
         ts = arrays["timestamp"].reshape(-1).astype(np.float64)
-        if self.v3:
+        if self.v3 and not self.image_stored:
             ts = ts + float(ep[f"videos/{self.video_key}/from_timestamp"])
         return LowDim(gather(self.state_spec, "state"), gather(self.action_spec, "action"), instruction, ts)
 
     def frames(self, pos: int, frame_idx: np.ndarray) -> np.ndarray:
+        if self.image_stored:
+            return self._image_frames(pos, np.asarray(frame_idx))
         ts = self.low_dim(pos).timestamps[np.asarray(frame_idx)]
         feature = self.features[self.video_key]
         video_fps = float((feature.get("info") or feature.get("video_info") or {}).get("video.fps", self.fps))
         return decode_at(self._video_file(self._episodes[pos]), ts, video_fps, where=f"{self.describe(pos)}: ")
+
+    def _image_frames(self, pos: int, frame_idx: np.ndarray) -> np.ndarray:
+        """Rows ``frame_idx`` of the episode's image column, decoded (only their row groups are read)."""
+        ep, key, where = self._episodes[pos], self.video_key, self.describe(pos)
+        path = self._data_file(ep)
+        try:
+            pf = pq.ParquetFile(path)
+            if key not in pf.schema_arrow.names:
+                raise DataError(f"{where}: parquet {path} lacks image column {key!r}")
+            rows = episode_rows(pf, int(ep["episode_index"]) if self.v3 else None)
+            if len(rows) != self.length(pos) or frame_idx.min() < 0 or frame_idx.max() >= len(rows):
+                raise DataError(
+                    f"{where}: frames {frame_idx.tolist()} requested, parquet {path} holds {len(rows)} rows of the "
+                    f"episode (metadata says {self.length(pos)})"
+                )
+            cells = read_cells(pf, key, rows[frame_idx])
+        except (OSError, pa.ArrowException) as err:
+            raise DataError(f"{where}: cannot read parquet {path}: {err}") from err
+        frames = [
+            decode_image(c, self.root, f"{where}: {key} frame {int(t)}") for c, t in zip(cells, frame_idx, strict=True)
+        ]
+        shapes = sorted({f.shape for f in frames})
+        if len(shapes) > 1:
+            raise DataError(f"{where}: {key} frames {frame_idx.tolist()} differ in shape: {shapes}")
+        return np.stack(frames)
