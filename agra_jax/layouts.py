@@ -1,13 +1,15 @@
-"""A user's inputs in miniature, written by the libraries that publish them: random weights in the public
-layouts (diffusers ``CosmosTransformer3DModel`` and ``AutoencoderKLWan``, transformers ``Dinov2Model`` and
-``Qwen2_5_VLForConditionalGeneration`` with a Qwen-style chat-template tokenizer, all via ``save_pretrained``)
-at the widths of ``configs/real.py:scale=tiny`` / ``configs/sim.py:scale=tiny``, a LeRobot v2.1 dataset with
-a GR00T ``meta/modality.json`` (video at 96x128, not the model's 64x112) and an RLDS dataset (a tfds builder's
-output).
+"""``python -m agra_jax.layouts``: a user's inputs in miniature, written by the libraries that publish them.
 
-    python -m tests.e2e.layouts --out=DIR   # DIR/{cosmos,wan_vae,dinov2,qwen,robot,rlds}; prints the paths
+Random weights in the public layouts (diffusers ``CosmosTransformer3DModel`` and ``AutoencoderKLWan``,
+transformers ``Dinov2Model`` and ``Qwen2_5_VLForConditionalGeneration`` with a Qwen-style chat-template
+tokenizer, all via ``save_pretrained``) at the widths of ``real:scale=tiny`` / ``sim:scale=tiny``, a LeRobot
+v2.1 dataset with a GR00T ``meta/modality.json`` (video at 96x128, not the model's 64x112) and an RLDS dataset
+(a tfds builder's output).
 
-Nothing is downloaded: the tokenizer is a byte-level BPE trained here on the data's instructions.
+    python -m agra_jax.layouts --out=DIR   # DIR/{cosmos,wan_vae,dinov2,qwen,robot,rlds}; prints the paths
+
+Nothing is downloaded: the tokenizer is a byte-level BPE trained here on the data's instructions. The weights
+need ``pip install "agra_jax[torch]"``, the RLDS set ``agra_jax[rlds]`` (or ``--no-rlds``).
 """
 
 from __future__ import annotations
@@ -19,7 +21,8 @@ import os
 import numpy as np
 
 from agra_jax.data.synthetic import TASKS, write_lerobot
-from tests.torch_helpers import randomize_, torchvision_resize_shim
+
+EXTRAS = {"tensorflow": "rlds", "tensorflow_datasets": "rlds", "importlib_resources": "rlds"}  # else "torch"
 
 # The miniature's widths (configs/*.py:scale=tiny: model.preset=tiny, vae.preset=micro, target.size=tiny).
 COSMOS = dict(  # agra_jax.models.video_dit_config "tiny" at the WAM tiny preset's 8 layers
@@ -90,11 +93,24 @@ RLDS_IMAGE = (40, 72)
 RLDS_TASKS = ("stack the green block", "push the button")
 
 
-def write_cosmos(path: str, seed: int = 1) -> str:
-    import diffusers
-    from diffusers.models.transformers import transformer_cosmos
+def randomize_(module, seed: int = 0, std: float = 0.08) -> None:
+    """Give every parameter of a torch module random values (norm weights around 1): nothing trivially zero."""
+    import torch  # optional: agra_jax[torch]
 
-    transformer_cosmos.transforms = torchvision_resize_shim()  # torchvision does not import beside CPU torch
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in module.named_parameters():
+            noise = torch.randn(p.shape, generator=gen, dtype=torch.float32) * std
+            norm = name.endswith(("norm.weight", "norm_q.weight", "norm_k.weight", "gamma"))
+            p.copy_(1.0 + noise if norm or (".norm" in name and p.ndim == 1) else noise)
+
+
+def write_cosmos(path: str, seed: int = 1) -> str:
+    import diffusers  # optional: agra_jax[torch]
+
+    from agra_jax.torch_ref.policy import ensure_cosmos_resize
+
+    ensure_cosmos_resize()  # torchvision does not import beside a CPU-only torch
     model = diffusers.CosmosTransformer3DModel(**COSMOS)
     randomize_(model, seed=seed)  # every tensor non-trivial (diffusers zero-initialises some)
     model.save_pretrained(path)
@@ -102,7 +118,7 @@ def write_cosmos(path: str, seed: int = 1) -> str:
 
 
 def write_wan_vae(path: str) -> str:
-    import diffusers
+    import diffusers  # optional: agra_jax[torch]
     import torch
 
     torch.manual_seed(2)
@@ -111,7 +127,7 @@ def write_wan_vae(path: str) -> str:
 
 
 def write_dinov2(path: str, seed: int = 3) -> str:
-    import transformers
+    import transformers  # optional: agra_jax[torch]
 
     model = transformers.Dinov2Model(transformers.Dinov2Config(**DINOV2))
     randomize_(model, seed=seed, std=0.05)
@@ -122,7 +138,7 @@ def write_dinov2(path: str, seed: int = 3) -> str:
 def write_qwen(path: str, corpus: list[str]) -> str:
     """A random ``Qwen2_5_VLForConditionalGeneration`` (text width 2 layers x 24 = 48) and a byte-level BPE
     tokenizer trained on ``corpus`` with Qwen's special tokens, pad token and chat template."""
-    import torch
+    import torch  # optional: agra_jax[torch]
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
     from transformers import PreTrainedTokenizerFast, Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
 
@@ -187,7 +203,7 @@ def rlds_step(ep: int, t: int, n: int) -> dict:
 
 def write_rlds(path: str) -> str:
     """A tfds ``GeneratorBasedBuilder``'s array_record output (Open-X-style steps); returns the version dir."""
-    import tensorflow_datasets as tfds
+    import tensorflow_datasets as tfds  # writing needs tensorflow: agra_jax[rlds]
 
     class MiniRlds(tfds.core.GeneratorBasedBuilder):
         VERSION = tfds.core.Version("1.0.0")
@@ -241,12 +257,17 @@ def write_all(out: str, rlds: bool = True) -> dict[str, str]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(prog="python -m tests.e2e.layouts", description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", required=True)
-    p.add_argument("--no-rlds", action="store_true", help="skip the RLDS dataset (needs tensorflow-datasets)")
+    p = argparse.ArgumentParser(prog="python -m agra_jax.layouts", description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", required=True, help="directory to write (created)")
+    p.add_argument("--no-rlds", action="store_true", help="skip the RLDS dataset (needs agra_jax[rlds])")
     args = p.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
-    print(json.dumps(write_all(args.out, rlds=not args.no_rlds), indent=2))
+    try:
+        paths = write_all(args.out, rlds=not args.no_rlds)
+    except ModuleNotFoundError as err:
+        extra = EXTRAS.get((err.name or "").split(".")[0], "torch")
+        raise SystemExit(f"python -m agra_jax.layouts needs {err.name}: pip install \"agra_jax[{extra}]\"") from None
+    print(json.dumps(paths, indent=2))
 
 
 if __name__ == "__main__":

@@ -6,23 +6,7 @@ import types
 
 import numpy as np
 
-
-def randomize_(module, seed: int = 0, std: float = 0.08) -> None:
-    """Give every parameter random values (norm weights around 1) so parity is not trivially zero."""
-    import torch
-
-    gen = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for name, p in module.named_parameters():
-            noise = torch.randn(p.shape, generator=gen, dtype=torch.float32) * std
-            if (
-                name.endswith(("norm.weight", "norm_q.weight", "norm_k.weight", "gamma"))
-                or ".norm" in name
-                and p.ndim == 1
-            ):
-                p.copy_(1.0 + noise)
-            else:
-                p.copy_(noise)
+from agra_jax.layouts import randomize_  # noqa: F401 (one copy: the layouts tool randomises the same way)
 
 
 def torchvision_resize_shim():

@@ -8,7 +8,8 @@ of the tests: ml_collections' ``config_flags``, with list fields overridable as 
 parser that reads a JSON list for every list-typed field. Every other type keeps ml_collections' own parser
 (``--config.data.image_size='(64, 96)'`` for a tuple, ``--config.train.allow_config_change=True`` for a bool).
 A config file defines ``get_config(arg)``; ``arg`` is what follows ``:``. Configs come back locked, so a
-misspelt field fails before anything is built.
+misspelt field fails before anything is built. The shipped recipes (``agra_jax/configs/``) resolve from any
+directory as ``real``, ``real.py``, ``configs/real.py`` or ``agra_jax/configs/real.py`` (:func:`resolve_config`).
 """
 
 from __future__ import annotations
@@ -23,6 +24,23 @@ from absl import flags
 from ml_collections import config_flags
 
 from agra_jax.config.errors import ConfigError
+
+# The shipped recipes (package files, read by path: nothing here imports them).
+RECIPES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
+_RECIPE_DIRS = ("", "configs", os.path.join("agra_jax", "configs"))
+
+
+def resolve_config(spec: str) -> str:
+    """``PATH[:arg]`` with ``PATH`` an existing file as given, else a shipped recipe's file when ``PATH`` is
+    ``NAME``, ``NAME.py``, ``configs/NAME.py`` or ``agra_jax/configs/NAME.py``; otherwise unchanged."""
+    path, sep, arg = spec.partition(":")
+    if os.path.isfile(path):
+        return spec
+    head, name = os.path.split(os.path.normpath(path))
+    recipe = os.path.join(RECIPES, name if name.endswith(".py") else f"{name}.py")
+    if head in _RECIPE_DIRS and os.path.isfile(recipe):
+        return recipe + sep + arg
+    return spec
 
 
 class JsonListParser(flags.ArgumentParser):
@@ -53,7 +71,7 @@ def _register() -> None:
 def define_config(
     name: str = "config",
     default: str | None = None,
-    help_string: str = "config file (configs/*.py[:args]); override fields with --config.a.b=value",
+    help_string: str = "config file or recipe (demo | real | sim)[:args]; override fields with --config.a.b=value",
     *,
     flag_values: flags.FlagValues = flags.FLAGS,
     sys_argv: list[str] | None = None,
@@ -76,7 +94,7 @@ class _CheckedFileParser(config_flags.config_flags.ConfigFileFlagParser):
         self._argv = sys_argv
 
     def parse(self, path):
-        config = super().parse(path)
+        config = super().parse(resolve_config(path))
         for arg in sys.argv if self._argv is None else self._argv:
             if arg.startswith(f"--{self.name}."):
                 _check_field(config, arg[len(self.name) + 3 :].partition("=")[0])
@@ -84,11 +102,13 @@ class _CheckedFileParser(config_flags.config_flags.ConfigFileFlagParser):
 
 
 def load_config(spec: str, overrides: Sequence[str] = ()):
-    """``configs/demo.py[:arg]`` plus ``--config.a.b=value`` strings -> the locked config, parsed exactly as a
-    command line parses them (the tests and benchmarks load their configs through this)."""
+    """``configs/demo.py[:arg]`` (or ``demo[:arg]``: :func:`resolve_config`) plus ``--config.a.b=value`` strings
+    -> the locked config, parsed exactly as a command line parses them (tests and benchmarks load configs so)."""
+    spec = resolve_config(spec)
     path = spec.partition(":")[0]
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"config file {path} not found")
+        names = sorted(f[:-3] for f in os.listdir(RECIPES) if f.endswith(".py") and f != "__init__.py")
+        raise FileNotFoundError(f"config file {path} not found (a file, or a shipped recipe: {', '.join(names)})")
     values = flags.FlagValues()
     argv = ["load_config", f"--config={spec}"]
     holder = define_config(flag_values=values, sys_argv=argv)

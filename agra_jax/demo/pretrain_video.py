@@ -140,7 +140,7 @@ def pretrain(
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default=MICRO_COSMOS, help="diffusers CosmosTransformer3DModel directory to write")
-    p.add_argument("--config", default="configs/demo.py", help="the demo config file (run from the repo root)")
+    p.add_argument("--config", default="configs/demo.py", help="the demo config (file or recipe name)")
     p.add_argument("--steps", type=int, default=2400)
     p.add_argument("--episodes", type=int, default=400, help="expert episodes of the id split")
     p.add_argument("--data_seed", type=int, default=7, help="toy-world data seed (the demo trains on 0)")

@@ -3,7 +3,7 @@
     python -m agra_jax.demo.table1 --workdir=DIR            # the protocol of docs/toyworld.md (hours on 2 cores)
     python -m agra_jax.demo.table1 --workdir=DIR --smoke    # the same pipeline at a tiny budget (minutes)
 
-Run from the repository root (``--config`` is ``configs/demo.py``). The protocol (:data:`FULL`, fixed in
+``--config`` is ``configs/demo.py`` (found from any directory). The protocol (:data:`FULL`, fixed in
 docs/toyworld.md before any outcome): one stage-1 run (``train.stage=video_only``: L_vid alone, from the shipped
 micro Cosmos), then the arms ``agra_l8``, ``wam`` and ``freeze_backbone`` at several training seeds, every one
 initialised from that stage-1 checkpoint (``init.checkpoint``; the head from its own seed), the demo recipe
@@ -38,6 +38,7 @@ import jax
 import numpy as np
 from absl import logging as absl_logging
 
+from agra_jax.config.loader import resolve_config
 from agra_jax.demo import table1_report
 from agra_jax.demo.recipe import evaluate, prepare_toyworld_data
 from agra_jax.demo.table1_report import ARMS, SPLITS
@@ -164,7 +165,7 @@ def pin_protocol(workdir: str, protocol: Protocol) -> None:
 # ------------------------------------------------------------------------------------------------ configs
 def load_config(config_path: str, variant: str):
     """``get_config("variant=...")`` of the demo config file (what ``--config=PATH:variant=...`` loads)."""
-    spec = importlib.util.spec_from_file_location("table1_config", config_path)
+    spec = importlib.util.spec_from_file_location("table1_config", resolve_config(config_path))
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module.get_config(f"variant={variant}")
@@ -389,7 +390,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--workdir", required=True, help="where every run, piece and the table go")
     parser.add_argument("--smoke", action="store_true", help="the same pipeline at a tiny budget (SMOKE)")
-    parser.add_argument("--config", default="configs/demo.py", help="the demo config file (run from the repo root)")
+    parser.add_argument("--config", default="configs/demo.py", help="the demo config (file or recipe name)")
     parser.add_argument(
         "--report", action="store_true", help="only write DIR/table1_partial.md over the seeds finished in every arm"
     )

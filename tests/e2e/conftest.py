@@ -1,4 +1,4 @@
-"""Session fixtures of the end-to-end tests: the miniature public layouts (``tests.e2e.layouts``), written once
+"""Session fixtures of the end-to-end tests: the miniature public layouts (``agra_jax.layouts``), written once
 per test run and shared by the xdist workers (``tests.helpers.once_per_run``)."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import os
 
 import pytest
 
-from tests.e2e.layouts import write_all
+from agra_jax.layouts import write_all
 from tests.helpers import once_per_run
 
 

@@ -17,8 +17,8 @@ import pathlib
 import numpy as np
 import pytest
 
+from agra_jax.layouts import LEROBOT_VIDEO
 from tests.e2e import cli
-from tests.e2e.layouts import LEROBOT_VIDEO
 from tests.helpers import once_per_run, rel_err
 
 CONFIG = "configs/sim.py:scale=tiny"
