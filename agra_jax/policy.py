@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from agra_jax.config.errors import MissingPathError
 from agra_jax.config.saved import saved_config
 from agra_jax.config.typed import wam_config_from
 from agra_jax.data.hashed_text import hashed_text_table
@@ -76,7 +77,10 @@ def resolve_checkpoint(path: str) -> str:
             )
             if steps:
                 return os.path.join(root, str(steps[-1]))
-    raise FileNotFoundError(f"no checkpoint under {path} (expected <step>/params or checkpoints/<step>/params)")
+    raise MissingPathError(
+        f"--checkpoint={path}: no checkpoint under {path} (expected <step>/params or checkpoints/<step>/params); "
+        "give a training workdir or one of its checkpoints/<step> directories"
+    )
 
 
 class Policy:

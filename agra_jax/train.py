@@ -19,6 +19,7 @@ import jax
 from absl import app, flags
 from absl import logging as absl_logging
 
+from agra_jax import cli
 from agra_jax.config.loader import define_config
 from agra_jax.demo.recipe import evaluate_demo, prepare_toyworld_data
 from agra_jax.training import multihost
@@ -79,7 +80,7 @@ def main(argv: list[str]) -> None:
 
 def run() -> None:
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s: %(message)s")
-    app.run(multihost.fail_fast(main))
+    cli.absl_main(multihost.fail_fast(main))
 
 
 if __name__ == "__main__":

@@ -13,6 +13,11 @@ class MissingInputError(ConfigError):
     """A run would start a model part from random weights (or without its text cache) without being told to."""
 
 
+class MissingPathError(ConfigError, FileNotFoundError):
+    """A file or directory named by a flag or a field is not there (or is not what it must be); the message names
+    the flag or field and the path."""
+
+
 class ConfigChangedError(ConfigError):
     """A rerun on a workdir whose latest checkpoint was written with another config (the message lists the diff)."""
 

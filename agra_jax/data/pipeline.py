@@ -33,12 +33,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 
 import grain
 import numpy as np
 import orbax.checkpoint as ocp
 
-from agra_jax.config.errors import ConfigError
+from agra_jax.config.errors import ConfigError, MissingPathError
 from agra_jax.data.config import DataConfig, DataError, SourceConfig
 from agra_jax.data.normalize import Normalizer, load_stats
 from agra_jax.data.sources.base import Source
@@ -59,6 +60,19 @@ def open_source(cfg: SourceConfig) -> Source:
     if cfg.format == "rlds":
         return RLDSSource(cfg)
     raise ConfigError(f"SourceConfig.format: unknown {cfg.format!r}")
+
+
+def _open_field(i: int, cfg: SourceConfig) -> Source:
+    """Source ``i`` of ``data.sources``, its refusal naming the field: a dataset path that is not there, or a
+    directory its reader cannot open (RLDS paths may be tfds names)."""
+    field = f"data.sources[{i}].path"
+    fix = f"point --config.data.sources (source {cfg.name!r}, format {cfg.format!r}) at the dataset's root"
+    if cfg.format != "rlds" and not os.path.isdir(cfg.path):
+        raise MissingPathError(f"{field}={cfg.path}: no such directory; {fix}")
+    try:
+        return open_source(cfg)
+    except DataError as err:
+        raise ConfigError(f"{field}={cfg.path}: not a {cfg.format} dataset ({err}); {fix}") from err
 
 
 def good_episodes(source: Source, cfg: DataConfig) -> list[int]:
@@ -99,7 +113,7 @@ class Mixture:
 def open_mixture(data_config, *, require_stats: bool = True) -> Mixture:
     """Open every source; check dims; load stats (``require_stats=False`` only for the stats command)."""
     cfg = DataConfig.from_any(data_config)
-    sources = [open_source(s) for s in cfg.sources]
+    sources = [_open_field(i, s) for i, s in enumerate(cfg.sources)]
     positions = [good_episodes(src, cfg) for src in sources]
     ds = max(src.state_dim for src in sources) if cfg.max_state_dim == 0 else cfg.max_state_dim
     da = max(src.action_dim for src in sources) if cfg.max_action_dim == 0 else cfg.max_action_dim

@@ -9,8 +9,7 @@ import logging
 
 import pytest
 
-from agra_jax.config.errors import MissingInputError
-from agra_jax.data.config import DataError
+from agra_jax.config.errors import MissingInputError, MissingPathError
 from agra_jax.training.inputs import check_inputs, missing_inputs
 from agra_jax.training.task import build_task
 from tests.helpers import config_file
@@ -40,7 +39,7 @@ def test_allow_random_opts_out_and_logs_what_starts_random(tmp_path, caplog):
     with caplog.at_level(logging.WARNING, logger="agra_jax.train"):
         check_inputs(config, target_encoder=True)
     assert all(field in caplog.text for field in COMMANDS), caplog.text
-    with pytest.raises(DataError, match="/nonexistent/robot"):  # past the input check, on to the (missing) dataset
+    with pytest.raises(MissingPathError, match=r"data.sources\[0\].path=/nonexistent/robot"):  # past the input check
         build_task(config, str(tmp_path))
 
 

@@ -53,8 +53,8 @@ def test_changed_config_stops_the_cli_before_the_first_step(rerun):
          "--config.model.lambda_agra=0.5", "--config.optim.action_lr=0.01"],
         cwd=REPO, env=env, capture_output=True, text=True, timeout=600,
     )  # fmt: skip
-    assert run.returncode != 0
-    assert "ConfigChangedError" in run.stderr and "model.lambda_agra: 0.1 -> 0.5" in run.stderr, run.stderr[-3000:]
+    assert run.returncode == 2 and "Traceback" not in run.stderr, run.stderr[-3000:]  # a refusal (agra_jax.cli)
+    assert "model.lambda_agra: 0.1 -> 0.5" in run.stderr, run.stderr[-3000:]
     assert "optim.action_lr: 0.003 -> 0.01" in run.stderr and "allow_config_change=True" in run.stderr
     assert not os.path.exists(os.path.join(rerun, "config.json"))  # nothing rewritten
     assert sorted(os.listdir(os.path.join(rerun, "checkpoints"))) == ["4"]
