@@ -19,6 +19,7 @@ import logging
 import os
 import sys
 
+from agra_jax import cli
 from agra_jax.diagnostics import attention, future, intervene, pca, text_attention
 from agra_jax.diagnostics.data import load_samples
 from agra_jax.diagnostics.forward import Passes
@@ -80,4 +81,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    cli.main(main)

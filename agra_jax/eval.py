@@ -23,6 +23,8 @@ import time
 
 import numpy as np
 
+from agra_jax import cli
+from agra_jax.config.errors import ConfigError, MissingPathError
 from agra_jax.data.config import DataConfig
 from agra_jax.data.normalize import Normalizer
 from agra_jax.data.pipeline import open_source
@@ -122,6 +124,8 @@ def offline_errors(policy, step_dir: str, data: str, *, episodes: int, window_st
 
 def evaluate(args: argparse.Namespace, policy=None) -> dict:
     step_dir = resolve_checkpoint(args.checkpoint)
+    if args.data is not None and not os.path.isdir(args.data):
+        raise MissingPathError(f"--data={args.data}: no such dataset directory (a LeRobot dataset's root)")
     policy = load_policy(step_dir) if policy is None else policy
     out = args.out or os.path.join(checkpoint_workdir(step_dir), "eval")
     os.makedirs(out, exist_ok=True)
@@ -129,7 +133,10 @@ def evaluate(args: argparse.Namespace, policy=None) -> dict:
     data = args.data
     if data is None:
         if not toy:
-            raise ValueError("--data is required for checkpoints not trained on the toy world (held-out episodes)")
+            raise ConfigError(
+                f"--data is required: checkpoint {step_dir} was not trained on the toy world, so give a held-out"
+                " LeRobot dataset of its embodiment (--data=DATASET)"
+            )
         data = _heldout_toyworld(policy, out, args.split, max(args.episodes, 1), args.seed)
     t0 = time.time()
     report = {"checkpoint": step_dir, "seed": args.seed, "split": args.split if args.data is None else None}
@@ -177,4 +184,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    cli.main(main)

@@ -23,6 +23,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from agra_jax.config.errors import ConfigError, MissingPathError
 from agra_jax.convert import cosmos
 from agra_jax.convert.export import DTYPES, _cast, check_params, export_vae, export_video_dit, save_safetensors
 from agra_jax.convert.policy_keymap import params_to_torch
@@ -36,9 +37,9 @@ REQUIRED_ITEMS = ("params", "config", "stats")
 def _check_items(step_dir: str) -> None:
     missing = [item for item in REQUIRED_ITEMS if not os.path.isdir(os.path.join(step_dir, item))]
     if missing:
-        raise FileNotFoundError(
-            f"checkpoint {step_dir} lacks item(s) {missing}; a policy export needs {list(REQUIRED_ITEMS)} "
-            "(written by agra_jax.training.checkpoints.Checkpointer.save)"
+        raise MissingPathError(
+            f"--checkpoint: checkpoint {step_dir} lacks item(s) {missing}; a policy export needs "
+            f"{list(REQUIRED_ITEMS)} (written by agra_jax.training.checkpoints.Checkpointer.save)"
         )
 
 
@@ -60,9 +61,9 @@ def load_checkpoint(checkpoint: str) -> dict[str, Any]:
 
 def _check_options(dtype: str, video_format: str) -> None:
     if dtype not in DTYPES:
-        raise ValueError(f"--dtype={dtype!r}: use one of {DTYPES}")
+        raise ConfigError(f"--dtype={dtype!r}: use one of {DTYPES}")
     if video_format not in cosmos.FORMATS:
-        raise ValueError(f"--video-format={video_format!r}: use one of {cosmos.FORMATS}")
+        raise ConfigError(f"--video-format={video_format!r}: use one of {cosmos.FORMATS}")
 
 
 def export_policy(

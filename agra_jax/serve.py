@@ -20,6 +20,7 @@ import logging
 import os
 import sys
 
+from agra_jax import cli
 from agra_jax.policy import load_policy
 from agra_jax.serving.http import HTTPPolicyServer
 from agra_jax.serving.keymap import PRESETS, ObsMap
@@ -98,4 +99,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    cli.main(main)

@@ -29,6 +29,7 @@ import os
 import subprocess
 import sys
 
+from agra_jax import cli
 from agra_jax.bench.check import run_check
 from agra_jax.bench.compare_torch import compare_torch, format_compare
 from agra_jax.bench.infer import bench_infer, format_infer
@@ -169,4 +170,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.main(main)

@@ -23,7 +23,7 @@ from typing import Any
 from absl import flags
 from ml_collections import config_flags
 
-from agra_jax.config.errors import ConfigError
+from agra_jax.config.errors import ConfigError, MissingPathError
 
 # The shipped recipes (package files, read by path: nothing here imports them).
 RECIPES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
@@ -94,7 +94,14 @@ class _CheckedFileParser(config_flags.config_flags.ConfigFileFlagParser):
         self._argv = sys_argv
 
     def parse(self, path):
-        config = super().parse(resolve_config(path))
+        spec = resolve_config(path)
+        if not os.path.isfile(spec.partition(":")[0]):
+            names = sorted(f[:-3] for f in os.listdir(RECIPES) if f.endswith(".py") and f != "__init__.py")
+            raise MissingPathError(
+                f"--{self.name}={path}: config file {spec.partition(':')[0]} not found (a file, or a shipped recipe: "
+                f"{', '.join(names)})"
+            )
+        config = super().parse(spec)
         for arg in sys.argv if self._argv is None else self._argv:
             if arg.startswith(f"--{self.name}."):
                 _check_field(config, arg[len(self.name) + 3 :].partition("=")[0])
@@ -104,11 +111,6 @@ class _CheckedFileParser(config_flags.config_flags.ConfigFileFlagParser):
 def load_config(spec: str, overrides: Sequence[str] = ()):
     """``configs/demo.py[:arg]`` (or ``demo[:arg]``: :func:`resolve_config`) plus ``--config.a.b=value`` strings
     -> the locked config, parsed exactly as a command line parses them (tests and benchmarks load configs so)."""
-    spec = resolve_config(spec)
-    path = spec.partition(":")[0]
-    if not os.path.isfile(path):
-        names = sorted(f[:-3] for f in os.listdir(RECIPES) if f.endswith(".py") and f != "__init__.py")
-        raise FileNotFoundError(f"config file {path} not found (a file, or a shipped recipe: {', '.join(names)})")
     values = flags.FlagValues()
     argv = ["load_config", f"--config={spec}"]
     holder = define_config(flag_values=values, sys_argv=argv)

@@ -22,11 +22,6 @@ def data_config_from(config, workdir: str) -> DataConfig:
     """The validated :class:`DataConfig` of ``config.data`` with ``{workdir}`` in its paths resolved."""
     data = config.data.to_dict()
     data["stats_path"] = substitute_workdir(data["stats_path"], workdir)
-    if not data["sources"]:
-        raise ConfigError(
-            "data.sources is empty: give at least one dataset, e.g. "
-            '--config.data.sources=\'[{"name": "robot", "format": "lerobot", "path": "/data/robot"}]\''
-        )
     for i, s in enumerate(data["sources"]):
         if not isinstance(s, dict):
             raise ConfigError(f"data.sources[{i}]: expected a JSON object of SourceConfig fields, got {s!r}")

@@ -17,9 +17,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
+import os
 from collections.abc import Sequence
 
+from agra_jax import cli
+from agra_jax.config.errors import ConfigError
 from agra_jax.convert import load_torch
 from agra_jax.convert.export import export_weights
 from agra_jax.convert.jax_params import load_converted, save_converted
@@ -33,7 +35,7 @@ def _overrides(pairs: Sequence[str]) -> dict:
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key:
-            raise SystemExit(f"--set {pair!r}: expected FIELD=VALUE")
+            raise ConfigError(f"--set {pair!r}: expected FIELD=VALUE, e.g. --set image_size=[224,224]")
         try:
             parsed = json.loads(value)
         except json.JSONDecodeError:
@@ -74,6 +76,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     j.add_argument("--out", required=True)
     j.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="config override")
     args = parser.parse_args(argv)
+    if args.src is not None and not os.path.exists(args.src):
+        parser.error(f"--src={args.src}: no such file or directory")
 
     if args.command == "to-jax":
         if args.kind not in KINDS:
@@ -88,4 +92,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.main(main)

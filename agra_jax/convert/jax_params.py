@@ -15,6 +15,8 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from agra_jax.config.errors import MissingPathError
+
 
 def save_converted(out_dir: str, kind: str, config: Any, params: Any) -> None:
     out_dir = os.path.abspath(out_dir)
@@ -34,7 +36,7 @@ def is_converted(path: str) -> bool:
 def load_converted(path: str, expected_kind: str | None = None) -> tuple[str, dict, Any]:
     """``(kind, config dict, params)`` from a ``to-jax`` directory, on the default device."""
     if not is_converted(path):
-        raise FileNotFoundError(f"{path} is not a converted-weights directory (needs meta.json and params/)")
+        raise MissingPathError(f"{path} is not a converted-weights directory (needs meta.json and params/)")
     with open(os.path.join(path, "meta.json")) as fh:
         meta = json.load(fh)
     if expected_kind is not None and meta["kind"] != expected_kind:

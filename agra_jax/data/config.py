@@ -83,10 +83,13 @@ class DataConfig:
 
     def validate(self) -> DataConfig:
         def fail(field: str, why: str):
-            raise ConfigError(f"DataConfig.{field}: {why}")
+            raise ConfigError(f"data.{field}: {why}")
 
         if not self.sources:
-            fail("sources", "at least one source is required")
+            raise ConfigError(
+                "data.sources is empty: give at least one dataset, e.g. "
+                '--config.data.sources=\'[{"name": "robot", "format": "lerobot", "path": "/data/robot"}]\''
+            )
         names = [s.name for s in self.sources]
         if len(set(names)) != len(names):
             fail("sources", f"source names must be unique, got {names}")

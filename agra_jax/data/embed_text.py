@@ -16,6 +16,7 @@ import json
 
 from absl import flags
 
+from agra_jax import cli
 from agra_jax.config.errors import ConfigError
 from agra_jax.config.loader import define_config
 from agra_jax.data.pipeline import instruction_vocab
@@ -79,7 +80,5 @@ def _define_flags() -> None:
 
 
 if __name__ == "__main__":
-    from absl import app
-
     _define_flags()
-    app.run(main)
+    cli.absl_main(main)

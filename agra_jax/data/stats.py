@@ -11,11 +11,13 @@ modality.json slicing / the EgoDex 48-D transform), over every frame of every (g
 from __future__ import annotations
 
 import logging
+import os
 
 import numpy as np
 from absl import flags
 
-from agra_jax.config.errors import ConfigError
+from agra_jax import cli
+from agra_jax.config.errors import ConfigError, MissingPathError
 from agra_jax.config.loader import define_config
 from agra_jax.data.normalize import compute_stats, save_stats
 from agra_jax.data.pipeline import open_mixture
@@ -44,7 +46,9 @@ def main(argv) -> None:
         out = f.out or data.get("stats_path", "")
     else:
         if not f.path:
-            raise ConfigError("give --config=... or --format/--path")
+            raise ConfigError("give --config=... (its data.sources) or --format=FORMAT --path=DATASET")
+        if f.format != "rlds" and not os.path.isdir(f.path):
+            raise MissingPathError(f"--path={f.path}: no such dataset directory (the {f.format} dataset's root)")
         source = {"name": f.name or "source", "format": f.format, "path": f.path}
         for key in ("state_keys", "action_keys"):
             if getattr(f, key):
@@ -70,8 +74,6 @@ def _define_flags() -> None:
 
 
 if __name__ == "__main__":
-    from absl import app
-
     logging.basicConfig(level=logging.INFO)
     _define_flags()
-    app.run(main)
+    cli.absl_main(main)

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from agra_jax import cli
 from agra_jax.convert.export import export_vae
 from agra_jax.models import vae as vae_lib
 from agra_jax.toyworld.env import ToyWorldEnv
@@ -160,4 +161,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    cli.main(main)

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from agra_jax import cli
 from agra_jax.models import flow, losses
 from agra_jax.models.action_dit import ActionDiT
 from agra_jax.models.wam import repeat_rows
@@ -260,4 +261,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    cli.main(main)

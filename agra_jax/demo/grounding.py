@@ -20,6 +20,7 @@ import json
 
 import numpy as np
 
+from agra_jax import cli
 from agra_jax.diagnostics.forward import Passes
 from agra_jax.policy import load_policy
 from agra_jax.toyworld.env import ToyWorldEnv
@@ -113,4 +114,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    cli.main(main)

@@ -38,6 +38,8 @@ import sys
 import tempfile
 from collections.abc import Sequence
 
+from agra_jax import cli
+
 MICRO_COSMOS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "micro_cosmos")
 
 
@@ -157,4 +159,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    cli.main(main)

@@ -38,6 +38,7 @@ import jax
 import numpy as np
 from absl import logging as absl_logging
 
+from agra_jax import cli
 from agra_jax.config.loader import resolve_config
 from agra_jax.demo import table1_report
 from agra_jax.demo.recipe import evaluate, prepare_toyworld_data
@@ -412,4 +413,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    cli.main(main)

@@ -11,6 +11,7 @@ import argparse
 import json
 import sys
 
+from agra_jax import cli
 from agra_jax.toyworld.env import DEFAULT_HORIZON
 from agra_jax.toyworld.lerobot_writer import write_dataset
 from agra_jax.toyworld.splits import SPLITS
@@ -55,4 +56,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.main(main)
