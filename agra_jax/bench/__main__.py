@@ -4,9 +4,12 @@
              --compare-torch: the same step in the PyTorch reference, last line ``speedup_vs_torch: X.XX``
     memory   [--config=configs/real.py] [--devices=8,32] [--remat=none,save_attn,...] [--no-compile]
              AOT per-device memory of the train step on a mocked topology (fake CPU devices);
+             --topology=v5p:2x4x4: compiled by libtpu for that TPU slice from this host (pip install ".[tpu-aot]");
              --real-devices: compile for the visible accelerators instead (on a GPU host)
-             beside the analytic budget term by term and the compiled step's largest buffers (--buffers=N)
-    infer    [--config=...] [--batch-sizes=1,8]   latency of sample_actions (1 video pass + 4 action steps)
+             beside the analytic budget term by term and the compiled step's largest buffers (--buffers=N);
+             global batch: the config's train.batch_size, or --per-device-batch x the mesh's batch shards
+    infer    [--config=...] [--batch-sizes=1,8]   latency of sample_actions (1 video pass + 4 action steps);
+             --topology=NAME: compile it for that TPU slice (memory and compile time, nothing timed)
     data     [--config=...] [--num-workers=N] [--consume=SAMPLES_PER_S]   loader rate vs step consumption
     vae      [--config=...]                        VAE encode clips/s
     check    --out=DIR [--smoke] [--deadline-s=S]  every GPU figure in one process (launch/gpu_check.sh)
@@ -34,6 +37,7 @@ from agra_jax.bench.check import run_check
 from agra_jax.bench.compare_torch import compare_torch, format_compare
 from agra_jax.bench.infer import bench_infer, format_infer
 from agra_jax.bench.memory import bench_memory, format_memory
+from agra_jax.bench.topology import INSTALL_HINT, have_libtpu
 from agra_jax.bench.train import bench_train, format_train
 from agra_jax.bench.vae import bench_vae, format_vae
 from agra_jax.compile_cache import enable_compilation_cache
@@ -54,10 +58,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=None, help="train --compare-torch: batch (default: config's)")
     p.add_argument("--torch-threads", type=int, default=None, help="train --compare-torch: torch.set_num_threads")
     p.add_argument("--devices", default="8,32", help="memory: device counts to mock, comma-separated")
-    p.add_argument("--remat", default="none,save_attn,dots_no_batch,full", help="memory: video remat policies")
+    p.add_argument("--remat", default=None, help="memory: video remat policies, comma-separated (default: config's)")
     p.add_argument("--head-remat", default=None, help="memory: the head's remat policy (default: the config's)")
     p.add_argument("--buffers", type=int, default=8, help="memory: list this many largest buffers (0: none)")
-    p.add_argument("--per-device-batch", type=int, default=8, help="memory: batch per device")
+    p.add_argument("--per-device-batch", type=int, default=None, help="memory: batch per device (default: config's)")
+    p.add_argument("--topology", default=None, help="memory, infer: compile for this TPU topology (libtpu AOT)")
     p.add_argument("--no-compile", action="store_true", help="memory: lower only")
     p.add_argument("--real-devices", action="store_true", help="memory: use the visible accelerators, no mock")
     p.add_argument("--batch-sizes", default="1,8", help="infer: batch sizes")
@@ -111,7 +116,14 @@ def main(argv: list[str] | None = None) -> int:
             min_batch=args.min_batch,
             max_batch=args.max_batch,
         )
-    if args.what == "memory":
+    if args.topology and args.what not in ("memory", "infer"):
+        _parser().error("--topology applies to memory and infer")
+    if args.topology:  # the host runs on its CPU; libtpu only compiles (agra_jax.bench.topology)
+        os.environ["JAX_PLATFORMS"] = "cpu"
+        if not have_libtpu():
+            print(f"bench {args.what} --topology={args.topology}: {INSTALL_HINT}", file=sys.stderr)
+            return 2
+    elif args.what == "memory":
         counts = [int(x) for x in args.devices.split(",") if x]
         if args.real_devices:
             counts = counts[:0]
@@ -144,12 +156,14 @@ def main(argv: list[str] | None = None) -> int:
                 config.model.head_remat = args.head_remat
         result = bench_memory(
             config,
-            remat=tuple(args.remat.split(",")),
+            remat=tuple(args.remat.split(",")) if args.remat else None,
             per_device_batch=args.per_device_batch,
             compile=not args.no_compile,
             buffers=args.buffers,
+            topology=args.topology,
         )
         text = format_memory(result)
+        result = {"rows": result}
     elif args.what == "infer":
         sizes = tuple(int(x) for x in args.batch_sizes.split(","))
         result = bench_infer(config, batch_sizes=sizes, warmup=args.warmup, iters=args.iters)

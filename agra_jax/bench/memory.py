@@ -14,63 +14,103 @@ bound a GPU's from above.
 
 from __future__ import annotations
 
+import copy
 import tempfile
 import time
 from typing import Any
 
 import jax
-import numpy as np
 
 from agra_jax.bench.budget import format_budget, memory_budget, tree_bytes
 from agra_jax.bench.hlo_buffers import compile_explained, format_buffers
+from agra_jax.bench.topology import hbm_gb, topology_devices
 from agra_jax.bench.train import StepSetup, memory_figures
+from agra_jax.config.errors import ConfigError
+from agra_jax.models.layers import attention_backend
 from agra_jax.training.mesh import mesh_shape
 
 H100_GB = 80.0
 
 
 def attention_kind(config) -> str:
-    """What ``model.attention_impl`` resolves to here (see ``agra_jax.models.layers.attention``)."""
+    """What ``model.attention_impl`` resolves to for the mesh being compiled for (``layers.attention_backend``)."""
     impl = config.model.attention_impl
     if impl == "auto":
         half = config.model.video_dtype in ("bfloat16", "float16")
-        return "cudnn" if jax.default_backend() == "gpu" and half else "xla"
+        return {"gpu": "cudnn" if half else "xla", "tpu": "splash"}.get(attention_backend(), "xla")
     return impl
+
+
+def topology_mesh_devices(config, name: str) -> list:
+    """The devices of TPU topology ``name``, checked against the config's mesh and batch: the mesh's ``-1`` axis
+    takes the chips the others leave, a mesh that does not fill the chips exactly, or a batch it does not divide,
+    is refused in one line naming both (:class:`ConfigError`)."""
+    devices = topology_devices(name)
+    sizes = (config.mesh.data, config.mesh.fsdp, config.mesh.tensor, config.mesh.context)
+    axes = "mesh.data x fsdp x tensor x context"
+    try:
+        shape = mesh_shape(sizes, len(devices))
+    except ValueError as err:
+        raise ConfigError(f"{axes} = {sizes} does not fit the {len(devices)} chips of {name} ({err})") from None
+    batch_shards = shape[0] * shape[1]
+    if config.train.batch_size % batch_shards:
+        raise ConfigError(
+            f"train.batch_size={config.train.batch_size} is not divisible by mesh.data x mesh.fsdp = {batch_shards} "
+            f"(mesh {shape} on the {len(devices)} chips of {name})"
+        )
+    return devices
 
 
 def bench_memory(
     config,
     *,
-    remat: tuple[str, ...] = ("none", "save_attn", "dots_no_batch", "full"),
-    per_device_batch: int = 8,
+    remat: tuple[str, ...] | None = None,
+    per_device_batch: int | None = None,
     compile: bool = True,
     buffers: int = 8,
     workdir: str | None = None,
     compile_options: dict | None = None,
+    topology: str | None = None,
 ) -> list[dict[str, Any]]:
-    """One row per video remat policy: ``{"remat", "head_remat", "n_devices", "mesh", "batch_size",
-    "per_device_batch", "lower_s", "state_gb", "budget", ["compile_s", "argument_gb", "output_gb", "alias_gb",
-    "temp_gb", "peak_gb", "fits_80gb", "buffers"]}`` (GB per device; ``buffers``: the ``buffers`` largest)."""
+    """One row per video remat policy (default: the config's own) of the step ``agra_jax.train`` runs (the same
+    :func:`~agra_jax.training.loop.jit_train_step`, abstract inputs, the state donated), compiled for the visible
+    devices, or with ``topology`` for that TPU topology by libtpu from this host (:mod:`agra_jax.bench.topology`).
+    Global batch: ``per_device_batch`` x the batch shards of the mesh if given, else ``train.batch_size``.
+
+    Row: ``{"topology", "chips", "n_devices", "mesh", "remat", "head_remat", "attention", "batch_size",
+    "per_device_batch", "lower_s", "state_gb", "budget", "hbm_gb", ["compile_s", "argument_gb", "output_gb",
+    "alias_gb", "temp_gb", "peak_gb", "fits", "buffers"]}`` (GB per device; ``buffers``: the
+    ``buffers`` largest of the compiled program's buffer assignment; ``hbm_gb``: the chip's memory, an H100's
+    80 GB without a topology; ``fits``: ``peak_gb <= hbm_gb``)."""
     rows = []
+    config = copy.deepcopy(config)
+    remat = tuple(remat) if remat else (config.model.video_remat,)
+    devices = topology_mesh_devices(config, topology) if topology else None
+    hbm = hbm_gb(topology) if topology else H100_GB
     with tempfile.TemporaryDirectory() as tmp:
         workdir = workdir or tmp
         for policy in remat:
             with config.unlocked():
                 config.model.video_remat = policy
-            n = _mesh_size(config)
-            with config.unlocked():
-                config.train.batch_size = per_device_batch * n
-            setup = StepSetup(config, workdir, donate=True)
+                if per_device_batch:
+                    config.train.batch_size = per_device_batch * _batch_shards(config, devices)
+            setup = StepSetup(config, workdir, donate=True, devices=devices)
+            with setup.context():
+                attention = attention_kind(config)
             t0 = time.perf_counter()
             lowered = setup.lower()
             row: dict[str, Any] = {
-                "remat": policy,
-                "head_remat": config.model.head_remat,
+                "topology": topology,
+                "chips": int(setup.mesh.devices.size),
                 "n_devices": int(setup.mesh.devices.size),
                 "mesh": dict(setup.mesh.shape),
+                "remat": policy,
+                "head_remat": config.model.head_remat,
+                "attention": attention,
                 "batch_size": int(config.train.batch_size),
                 "per_device_batch": int(config.train.batch_size) // setup.n_batch_shards,
                 "lower_s": time.perf_counter() - t0,
+                "hbm_gb": hbm,
             }
             budget = memory_budget(
                 setup.task,
@@ -79,7 +119,7 @@ def bench_memory(
                 setup.frozen,
                 per_device_batch=row["per_device_batch"],
                 n_devices=row["n_devices"],
-                attention=attention_kind(config),
+                attention=attention,
             )
             row["state_gb"] = tree_bytes(setup.abstract_state) / 1e9
             row["budget"] = budget
@@ -91,32 +131,36 @@ def bench_memory(
                     compiled = lowered.compile(compile_options)
                 row["compile_s"] = time.perf_counter() - t0
                 row.update(memory_figures(compiled))
-                row["fits_80gb"] = row["peak_gb"] <= H100_GB
+                row["fits"] = row["peak_gb"] <= hbm
             rows.append(row)
     return rows
 
 
-def _mesh_size(config) -> int:
-    """Devices of the config's mesh (``make_mesh``: all of them with a -1, else the first ``prod(sizes)``)."""
+def _batch_shards(config, devices) -> int:
+    """``mesh.data x mesh.fsdp`` once the ``-1`` axis is resolved (``make_mesh``: over all devices with a -1,
+    else the first ``prod(sizes)``)."""
     sizes = (config.mesh.data, config.mesh.fsdp, config.mesh.tensor, config.mesh.context)
-    return int(np.prod(mesh_shape(sizes, jax.device_count()) if -1 in sizes else sizes))
+    n = len(devices) if devices is not None else jax.device_count()
+    shape = mesh_shape(sizes, n) if -1 in sizes else sizes
+    return int(shape[0] * shape[1])
 
 
 def format_memory(rows: list[dict]) -> str:
     out = [
-        "| devices | mesh | batch (per device) | video / head remat | state GB | analytic GB | temp GB | peak GB "
-        "| fits 80 GB | compile s |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| devices | mesh | batch (per device) | video / head remat | attention | state GB | analytic GB | temp GB "
+        "| peak GB | fits | compile s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         mesh = "x".join(f"{k}{v}" for k, v in r["mesh"].items() if v > 1) or "1"
+        where = f"{r['topology']} ({r['chips']} chips)" if r.get("topology") else str(r["n_devices"])
         peak = f"{r['peak_gb']:.1f}" if "peak_gb" in r else "not compiled"
         temp = f"{r['temp_gb']:.1f}" if "temp_gb" in r else "-"
-        fits = ("yes" if r["fits_80gb"] else "no") if "fits_80gb" in r else "-"
+        fits = (f"{'yes' if r['fits'] else 'no'} ({r['hbm_gb']:.0f} GB)") if "fits" in r else "-"
         comp = f"{r['compile_s']:.0f}" if "compile_s" in r else "-"
         out.append(
-            f"| {r['n_devices']} | {mesh} | {r['batch_size']} ({r['per_device_batch']}) | {r['remat']} / "
-            f"{r['head_remat']} | {r['state_gb']:.1f} | {r['budget']['total_gb']:.1f} | {temp} | {peak} | {fits} "
+            f"| {where} | {mesh} | {r['batch_size']} ({r['per_device_batch']}) | {r['remat']} / {r['head_remat']} "
+            f"| {r['attention']} | {r['state_gb']:.1f} | {r['budget']['total_gb']:.1f} | {temp} | {peak} | {fits} "
             f"| {comp} |"
         )
     for r in rows:

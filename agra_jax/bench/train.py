@@ -63,14 +63,18 @@ class StepSetup:
     ``task``, ``mesh``, ``rules``, ``jitted``, ``abstract_state``, ``frozen`` (abstract), ``batch`` (abstract),
     ``frozen_sh``, ``batch_sh``, ``n_batch_shards``. Use inside ``with setup.context():`` (mesh and logical axis
     rules). ``like``: a setup of the same model, optimizer and mesh (another batch size or remat policy) whose
-    state and frozen shapes are reused instead of tracing the model's initialisation again.
+    state and frozen shapes are reused instead of tracing the model's initialisation again. ``devices``: the
+    mesh's devices (default: all visible), e.g. a TPU topology's compile-only devices (:mod:`agra_jax.bench.topology`).
     """
 
-    def __init__(self, config, workdir: str, *, donate: bool | None = None, like: StepSetup | None = None):
+    def __init__(
+        self, config, workdir: str, *, donate: bool | None = None, like: StepSetup | None = None, devices=None
+    ):
         self.task = synthetic_task(config, workdir)
         self.config = config = self.task.config  # the synthetic copy (data and text replaced)
         self.rules = _rules(config)
-        self.mesh = mesh_lib.make_mesh((config.mesh.data, config.mesh.fsdp, config.mesh.tensor, config.mesh.context))
+        sizes = (config.mesh.data, config.mesh.fsdp, config.mesh.tensor, config.mesh.context)
+        self.mesh = mesh_lib.make_mesh(sizes, devices=devices)
         self.n_batch_shards = self.mesh.shape["data"] * self.mesh.shape["fsdp"]
         b = int(config.train.batch_size)
         if b % self.n_batch_shards:

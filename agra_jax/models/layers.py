@@ -16,6 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.ad_checkpoint import checkpoint_name
 
+from agra_jax.models.splash import splash_attention
+
 Dtype = jnp.dtype
 
 REMAT_POLICIES = ("none", "full", "dots", "dots_no_batch", "save_attn")
@@ -111,22 +113,40 @@ def timestep_sinusoid(t: jax.Array, dim: int, *, flip_sin_to_cos: bool = True, m
     return jnp.concatenate([cos, sin] if flip_sin_to_cos else [sin, cos], axis=-1)
 
 
+def attention_backend() -> str:
+    """The platform being compiled for: the mesh's (``jax.set_mesh``, e.g. a TPU topology's compile-only devices
+    from this CPU host) when one is set, else ``jax.default_backend()``."""
+    mesh = jax.sharding.get_abstract_mesh()
+    device = None if mesh.empty else mesh.abstract_device
+    return device.platform if device is not None else jax.default_backend()
+
+
+ATTENTION_IMPLS = ("xla", "cudnn", "splash", "auto")
+
+
 def attention(
     q: jax.Array, k: jax.Array, v: jax.Array, *, implementation: str = "xla", mask: jax.Array | None = None
 ) -> jax.Array:
     """Scaled dot-product attention, ``[B, N, H, Dh]`` in, ``[B, N, H, Dh]`` out, scale ``1/sqrt(Dh)``.
 
-    ``implementation``: ``"xla"`` (any backend), ``"cudnn"`` (GPU flash attention, bf16/fp16), or
-    ``"auto"`` (cuDNN on GPU with half-precision inputs, XLA otherwise). ``mask``: boolean, broadcastable
-    to ``[B, H, Nq, Nk]``, True = attend.
+    ``implementation``: ``"xla"`` (any backend), ``"cudnn"`` (GPU flash attention, bf16/fp16), ``"splash"``
+    (TPU flash attention, :mod:`agra_jax.models.splash`; off TPU in Pallas's interpreter), or ``"auto"``
+    (cuDNN on GPU with half-precision inputs, splash on TPU, XLA otherwise; XLA wherever a ``mask`` is given).
+    ``mask``: boolean, broadcastable to ``[B, H, Nq, Nk]``, True = attend.
     """
+    if implementation not in ATTENTION_IMPLS:
+        raise ValueError(f"attention implementation {implementation!r}: use one of {ATTENTION_IMPLS}")
+    backend = attention_backend()
     if implementation == "auto":
-        on_gpu = jax.default_backend() == "gpu"
-        implementation = "cudnn" if on_gpu and q.dtype in (jnp.bfloat16, jnp.float16) and mask is None else "xla"
-    if implementation not in ("xla", "cudnn"):
-        raise ValueError(f"attention implementation {implementation!r}: use 'xla', 'cudnn' or 'auto'")
+        half = q.dtype in (jnp.bfloat16, jnp.float16)
+        implementation = {"gpu": "cudnn" if half else "xla", "tpu": "splash"}.get(backend, "xla")
+        implementation = "xla" if mask is not None else implementation
     if implementation == "cudnn":
         out = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation="cudnn")
+    elif implementation == "splash":
+        if mask is not None:
+            raise ValueError("attention implementation 'splash' takes no mask here: use 'xla' or 'auto'")
+        out = splash_attention(q, k, v, interpret=backend != "tpu")
     else:
         out = _xla_attention(q, k, v, mask)
     return checkpoint_name(out, "attn_out")

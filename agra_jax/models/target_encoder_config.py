@@ -13,6 +13,7 @@ from typing import Any
 import jax.numpy as jnp
 
 from agra_jax.config.errors import ConfigError
+from agra_jax.models.layers import ATTENTION_IMPLS
 from agra_jax.models.vit_resize import POS_RESIZE_RULES
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -54,7 +55,7 @@ class TargetEncoderConfig:
     std: tuple[float, float, float] = IMAGENET_STD
     dtype: str = "bfloat16"
     param_dtype: str = "bfloat16"
-    attention_impl: str = "xla"  # xla | cudnn | auto
+    attention_impl: str = "xla"  # xla | cudnn | splash | auto (agra_jax.models.layers.attention)
 
     @property
     def head_dim(self) -> int:
@@ -122,8 +123,8 @@ class TargetEncoderConfig:
         for field in ("dtype", "param_dtype"):
             if getattr(self, field) not in DTYPES:
                 fail(field, f"must be one of {DTYPES}, got {getattr(self, field)!r}")
-        if self.attention_impl not in ("xla", "cudnn", "auto"):
-            fail("attention_impl", f"{self.attention_impl!r}: use 'xla', 'cudnn' or 'auto'")
+        if self.attention_impl not in ATTENTION_IMPLS:
+            fail("attention_impl", f"{self.attention_impl!r}: use one of {ATTENTION_IMPLS}")
         return self
 
 

@@ -6,7 +6,7 @@ import dataclasses
 from typing import Any
 
 from agra_jax.config.errors import ConfigError
-from agra_jax.models.layers import REMAT_POLICIES
+from agra_jax.models.layers import ATTENTION_IMPLS, REMAT_POLICIES
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,7 +36,7 @@ class VideoDiTConfig:
     norm_eps: float = 1e-6
     dtype: str = "float32"  # compute dtype: float32 | bfloat16
     remat: str = "none"  # one of layers.REMAT_POLICIES
-    attention_impl: str = "xla"  # xla | cudnn | auto
+    attention_impl: str = "xla"  # xla | cudnn | splash | auto (agra_jax.models.layers.attention)
     scan_unroll: int = 1  # layers per iteration of the layer scan (num_layers: straight-line code)
 
     @property
@@ -70,8 +70,8 @@ class VideoDiTConfig:
             fail("dtype", f"must be 'float32' or 'bfloat16', got {self.dtype!r}")
         if self.remat not in REMAT_POLICIES:
             fail("remat", f"{self.remat!r} unknown; choose one of {REMAT_POLICIES}")
-        if self.attention_impl not in ("xla", "cudnn", "auto"):
-            fail("attention_impl", f"{self.attention_impl!r}: use 'xla', 'cudnn' or 'auto'")
+        if self.attention_impl not in ATTENTION_IMPLS:
+            fail("attention_impl", f"{self.attention_impl!r}: use one of {ATTENTION_IMPLS}")
         if not 1 <= self.scan_unroll <= self.num_layers:
             fail("scan_unroll", f"must be in [1, num_layers={self.num_layers}], got {self.scan_unroll}")
         if self.adaln_lora_dim <= 0:

@@ -13,7 +13,7 @@ import math
 from typing import Any
 
 from agra_jax.config.errors import ConfigError
-from agra_jax.models.layers import REMAT_POLICIES
+from agra_jax.models.layers import ATTENTION_IMPLS, REMAT_POLICIES
 from agra_jax.models.video_dit_config import VideoDiTConfig, video_dit_config
 
 PASSES = ("action_cond", "video")
@@ -102,8 +102,8 @@ class ActionDiTConfig:
             _fail(cls, "dtype", f"must be 'float32' or 'bfloat16', got {self.dtype!r}")
         if self.remat not in REMAT_POLICIES:
             _fail(cls, "remat", f"{self.remat!r} unknown; choose one of {REMAT_POLICIES}")
-        if self.attention_impl not in ("xla", "cudnn", "auto"):
-            _fail(cls, "attention_impl", f"{self.attention_impl!r}: use 'xla', 'cudnn' or 'auto'")
+        if self.attention_impl not in ATTENTION_IMPLS:
+            _fail(cls, "attention_impl", f"{self.attention_impl!r}: use one of {ATTENTION_IMPLS}")
         return self
 
     def replace(self, **changes: Any) -> ActionDiTConfig:

@@ -47,9 +47,10 @@ def _rules(config) -> tuple:
 
 
 def build_state_fns(task, config, mesh):
-    """Abstract state, its shardings, labels, optimizer and the jitted init (creates sharded arrays)."""
+    """Abstract state, its shardings, labels, optimizer and the jitted init (creates sharded arrays). Nothing runs
+    eagerly (the key is abstract too), so this also serves a compile-only mesh (``bench memory --topology``)."""
     rules = _rules(config)
-    rng = jax.random.PRNGKey(config.train.seed)
+    rng = jax.eval_shape(jax.random.PRNGKey, config.train.seed)
     abstract_params = jax.eval_shape(task.init_params, rng)
     labels = param_labels(mesh_lib.unbox(abstract_params), config.train.stage, task.freeze_backbone)
     tx, schedules = make_optimizer(config.optim, config.train.num_steps, labels)

@@ -79,7 +79,7 @@ def test_bench_train_flops_mfu_and_memory(tmp_path):
     print(format_memory([row]))
     assert row["n_devices"] == 2 and row["batch_size"] == 8
     assert 0 < row["temp_gb"] < r["temp_gb"], (row["temp_gb"], r["temp_gb"])
-    assert row["peak_gb"] > row["state_gb"] > 0 and row["fits_80gb"]
+    assert row["peak_gb"] > row["state_gb"] > 0 and row["fits"] and row["hbm_gb"] == 80.0
     assert row["budget"]["total_gb"] > row["state_gb"] and row["buffers"]["top"][0]["gb"] > 0  # explained
 
 

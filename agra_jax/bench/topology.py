@@ -1,0 +1,73 @@
+"""Accelerator topologies compiled for from this host: libtpu's ahead-of-time TPU compiler, no TPU needed.
+
+``topology_devices("v5p:2x4x4")`` -> the topology's devices (one per chip; the shape counts chips), through
+``jax.experimental.topologies.get_topology_desc``, as MaxText's ``train_compile.py`` checks a pod-scale job
+before it runs. A mesh of them compiles (``jit(...).lower(...).compile()``) with the TPU compiler but executes
+nothing: any eager operation under such a mesh fails, so every input and key on this path is abstract.
+``hbm_gb(name)``: the HBM of one chip of that generation (Google's published figures, GB = 1e9 bytes). Slice
+names count TensorCores on v5p and v4 (two per chip), chips on v6e: v5p-8 = ``v5p:2x2x1`` (4 chips), v5p-64 =
+``v5p:2x4x4`` (32), v5p-128 = ``v5p:4x4x4`` (64), v6e-64 = ``v6e:8x8``, v4-64 = ``v4:2x4x4``.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+
+import numpy as np
+
+from agra_jax.config.errors import ConfigError
+
+# HBM per chip, GB (cloud.google.com/tpu/docs: v4 32 GiB, v5e 16 GiB, v5p 95 GiB, v6e 32 GiB).
+HBM_GB = {"v4": 34.4, "v5e": 17.2, "v5litepod": 17.2, "v5p": 95.0, "v6e": 34.4}
+# bf16 dense peak per chip, TFLOP/s (the same pages).
+PEAK_TFLOPS = {"v4": 275.0, "v5e": 197.0, "v5litepod": 197.0, "v5p": 459.0, "v6e": 918.0}
+INSTALL_HINT = 'the TPU compiler (libtpu) is not installed: pip install -e ".[tpu-aot]" (jax[tpu] of your jax version)'
+
+
+def generation(name: str) -> str:
+    """``"v5p:2x4x4"`` -> ``"v5p"``; refused (naming ``--topology``) if the generation is unknown."""
+    gen = name.split(":", 1)[0].lower()
+    if ":" not in name or gen not in HBM_GB:
+        raise ConfigError(f"--topology={name!r}: give GENERATION:SHAPE with a generation of {sorted(HBM_GB)}")
+    return gen
+
+
+def hbm_gb(name: str) -> float:
+    return HBM_GB[generation(name)]
+
+
+def peak_tflops(name: str) -> float:
+    return PEAK_TFLOPS[generation(name)]
+
+
+def slice_name(name: str) -> str:
+    """``"v5p:2x4x4"`` -> ``"v5p-64"`` (Google's slice name: TensorCores on v5p / v4, chips otherwise)."""
+    gen, shape = generation(name), name.split(":", 1)[1]
+    chips = int(np.prod([int(x) for x in shape.split("x")]))
+    return f"{gen}-{chips * (2 if gen in ('v4', 'v5p') else 1)}"
+
+
+def have_libtpu() -> bool:
+    return importlib.util.find_spec("libtpu") is not None
+
+
+def topology_devices(name: str) -> list:
+    """The devices of TPU topology ``name`` (compile-only). Raises :class:`ConfigError` with the install hint
+    when libtpu is missing, and naming ``--topology`` when libtpu does not know the topology."""
+    generation(name)
+    if not have_libtpu():
+        raise ConfigError(INSTALL_HINT)
+    # libtpu looks for the TPU VM's metadata at start (none on this host: it prints a page of errors unless told
+    # the slice and the worker), and takes a lock that a second compile-only process (a parallel test worker,
+    # two benchmarks) would otherwise fail on.
+    os.environ.setdefault("TPU_SKIP_MDS_QUERY", "1")
+    os.environ.setdefault("TPU_ACCELERATOR_TYPE", slice_name(name))
+    os.environ.setdefault("TPU_WORKER_HOSTNAMES", "localhost")
+    os.environ.setdefault("ALLOW_MULTIPLE_LIBTPU_LOAD", "1")
+    from jax.experimental import topologies  # imports libtpu: only on this path
+
+    try:
+        return list(topologies.get_topology_desc(platform="tpu", topology_name=name).devices)
+    except Exception as err:  # libtpu's own error for an unknown shape (a RuntimeError / XlaRuntimeError)
+        raise ConfigError(f"--topology={name!r}: libtpu does not know this topology ({err})") from err
