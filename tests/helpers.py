@@ -66,7 +66,7 @@ def demo_config(**train):
     cfg.train.log_every = 2
     cfg.train.checkpoint_every = 4
     cfg.train.async_checkpoint = False
-    cfg.train.tensorboard = False
+    cfg.train.loggers = ""
     cfg.train.fast_compile = True
     cfg.train.compilation_cache = ""  # the test session configures its own cache
     cfg.vae.preset = "micro"

@@ -140,7 +140,8 @@ def base_config() -> ml_collections.ConfigDict:
     c.train.ema_decay = 0.0
     c.train.max_nonfinite = 10
     c.train.peak_tflops = 0.0  # 0: from the device kind
-    c.train.tensorboard = True
+    # metrics.jsonl always; plus a comma-separated subset of tensorboard, wandb ("" none; wandb: agra_jax[wandb])
+    c.train.loggers = "tensorboard"
     c.train.fast_compile = False  # XLA optimisation off: faster compiles, slower steps (tests, CPU smoke runs)
     c.train.stop_after = 0  # >0: checkpoint and exit at this step (a time-sliced job); rerun to continue
     c.train.compilation_cache = "~/.cache/agra_jax/xla"  # persistent XLA cache ("" disables)

@@ -29,7 +29,8 @@ MAY_CHANGE = (
     "train.profile_steps",
     "train.allow_config_change",
     "train.async_checkpoint",
-    "train.tensorboard",
+    "train.loggers",
+    "train.tensorboard",  # train.loggers' predecessor, in checkpoints written before it
     "train.compilation_cache",
     "train.fast_compile",
     "train.peak_tflops",

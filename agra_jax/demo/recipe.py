@@ -21,7 +21,9 @@ from agra_jax.demo.reliance import image_reliance
 from agra_jax.policy import load_policy
 from agra_jax.toyworld.env import rollout, save_rollout_grid
 from agra_jax.toyworld.lerobot_writer import write_dataset
+from agra_jax.training.metrics import parse_loggers
 from agra_jax.training.multihost import barrier
+from agra_jax.training.wandb_run import log_evaluation
 
 log = logging.getLogger("agra_jax.toyworld")
 
@@ -119,5 +121,7 @@ def evaluate_demo(config, workdir: str) -> dict:
         return {}
     out = os.path.join(workdir, "eval")
     report = evaluate(workdir, list(t.eval_splits), t.eval_episodes, out, seed=t.eval_seed, execute=t.execute_steps)
+    if "wandb" in parse_loggers(config.train.loggers):
+        log_evaluation(workdir, report)  # into the training's W&B run
     print(f"plots and report: {out}/ (rollouts_<split>.png, eval.json); metrics: {workdir}/metrics.jsonl")
     return report

@@ -167,7 +167,7 @@ def train(config, workdir: str, task) -> dict[str, Any]:
         )
         flops = task.flops_per_step(config.train.batch_size)
         peak = peak_tflops_per_device(config.train.peak_tflops)
-        writer = MetricWriter(workdir, tensorboard=config.train.tensorboard)
+        writer = MetricWriter(workdir, loggers=config.train.loggers, config=json.loads(config.to_json_best_effort()))
         writer.truncate_after(start)
         progress = Progress(config.train.num_steps, start)
         preempt = PreemptionFlag().install()

@@ -1,8 +1,9 @@
-"""Metric writers (JSONL, TensorBoard, console) and MFU bookkeeping.
+"""Metric writers (JSONL, TensorBoard, Weights & Biases, console) and MFU bookkeeping.
 
 ``WORKDIR/metrics.jsonl`` holds one JSON object per logged step with at least ``step``, ``loss``,
 ``loss_video`` (null with the video DiT frozen), ``loss_action``, ``loss_agra`` (null when AGRA is off or the
-video DiT is frozen), ``lr``, ``step_time_s``.
+video DiT is frozen), ``lr``, ``step_time_s``. ``train.loggers`` adds TensorBoard (``WORKDIR/tensorboard/``)
+and/or W&B (:mod:`agra_jax.training.wandb_run`), which get the same scalars; JSONL is always written.
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ from collections.abc import Mapping
 
 import jax
 import numpy as np
+
+from agra_jax.config.errors import ConfigError
 
 # Dense bf16 peak TFLOP/s per device, by substring of ``device.device_kind`` (lower-case).
 PEAK_TFLOPS = {
@@ -30,6 +33,28 @@ PEAK_TFLOPS = {
     "tpu v5e": 197.0,
     "tpu v4": 275.0,
 }
+
+
+LOGGERS = ("tensorboard", "wandb")
+
+
+def parse_loggers(value: str | tuple | list) -> tuple[str, ...]:
+    """``train.loggers`` (comma-separated or a tuple of :data:`LOGGERS`; empty: none) -> names. Errors name the field
+    and, for ``wandb`` without the package, how to install it."""
+    names = tuple(n.strip() for n in value.split(",")) if isinstance(value, str) else tuple(value)
+    names = tuple(n for n in names if n)
+    unknown = [n for n in names if n not in LOGGERS]
+    if unknown:
+        raise ConfigError(f"train.loggers={value!r}: unknown {unknown}; a comma-separated subset of {LOGGERS}, or ''")
+    if "wandb" in names:
+        try:
+            import wandb  # noqa: F401  (optional extra; imported where it logs)
+        except ImportError as err:
+            raise ConfigError(
+                f"train.loggers={value!r} needs the wandb package: pip install 'agra_jax[wandb]' (or pip install "
+                "wandb), or drop wandb from train.loggers"
+            ) from err
+    return names
 
 
 def peak_tflops_per_device(override: float = 0.0) -> float | None:
@@ -50,18 +75,31 @@ def peak_memory_gb() -> float | None:
 
 
 class MetricWriter:
-    """Writes logged steps to ``metrics.jsonl`` and TensorBoard (process 0 only)."""
+    """Writes logged steps to ``metrics.jsonl`` and the ``loggers`` (``train.loggers``), on process 0 only.
+    ``config`` (the resolved run config) goes to W&B, whose run resumes across restarts of the workdir."""
 
-    def __init__(self, workdir: str, *, tensorboard: bool = True, enabled: bool | None = None):
+    def __init__(
+        self,
+        workdir: str,
+        *,
+        loggers: str | tuple = "tensorboard",
+        config: Mapping | None = None,
+        enabled: bool | None = None,
+    ):
         self.enabled = jax.process_index() == 0 if enabled is None else enabled
         self.path = os.path.join(workdir, "metrics.jsonl")
-        self._tb = None
+        names = parse_loggers(loggers)
+        self._tb = self._wandb = None
         if self.enabled:
             os.makedirs(workdir, exist_ok=True)
-            if tensorboard:
+            if "tensorboard" in names:
                 from tensorboardX import SummaryWriter  # heavy: only when TensorBoard is on
 
                 self._tb = SummaryWriter(os.path.join(workdir, "tensorboard"))
+            if "wandb" in names:
+                from agra_jax.training.wandb_run import open_run  # optional extra: only when W&B is on
+
+                self._wandb = open_run(workdir, config)
 
     def truncate_after(self, step: int) -> None:
         """Drop records past ``step`` (written by a run that died before checkpointing them)."""
@@ -80,15 +118,19 @@ class MetricWriter:
             record[key] = None if value is None else float(value)
         with open(self.path, "a") as fh:
             fh.write(json.dumps(record) + "\n")
+        finite = {k: v for k, v in record.items() if k != "step" and v is not None and np.isfinite(v)}
         if self._tb is not None:
-            for key, value in record.items():
-                if key != "step" and value is not None and np.isfinite(value):
-                    self._tb.add_scalar(key, value, step)
+            for key, value in finite.items():
+                self._tb.add_scalar(key, value, step)
             self._tb.flush()
+        if self._wandb is not None:
+            self._wandb.log(finite, step=int(step))
 
     def close(self) -> None:
         if self._tb is not None:
             self._tb.close()
+        if self._wandb is not None:
+            self._wandb.finish()
 
 
 class Progress:

@@ -27,6 +27,7 @@ from agra_jax.training.checkpoints import ASSETS_FORMAT
 from agra_jax.training.fingerprints import run_fingerprints
 from agra_jax.training.frozen import init_frozen, load_initial_params
 from agra_jax.training.inputs import check_inputs
+from agra_jax.training.metrics import parse_loggers
 from agra_jax.training.optim import trainable_groups
 from agra_jax.training.targets import TargetSpec
 
@@ -59,6 +60,7 @@ class WAMTask:
         self.target = TargetSpec.from_config(config.target, self.cfg) if self.loss_cfg.agra else None
         self._check_shapes()
         check_inputs(config, target_encoder=self.uses_target_encoder)
+        parse_loggers(config.train.loggers)  # an unknown logger, or wandb not installed, stops the run here
         self.stats = self._policy_assets()
         self.instructions = self.stats["instructions"]
         self.model = WorldActionModel(self.cfg)

@@ -135,7 +135,7 @@ def test_pretrain_writes_a_video_dit_the_demo_loads(tmp_path, monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", xla_flags(1))  # the subprocesses run on one CPU device, not the suite's 8
     cache = os.path.abspath(os.environ.get("AGRA_TEST_XLA_CACHE", str(tmp_path / "xla")))
     out = str(tmp_path / "micro_cosmos")
-    extra = ["--config.train.fast_compile=True", "--config.train.batch_size=2", "--config.train.tensorboard=False"]
+    extra = ["--config.train.fast_compile=True", "--config.train.batch_size=2", "--config.train.loggers="]
     extra.append(f"--config.train.compilation_cache={cache}")
     kwargs = dict(steps=2, episodes=2, data_seed=7, seed=0, workdir=str(tmp_path / "run"), extra=extra)
     assert pretrain_video.pretrain(out, config=os.path.join(ROOT, "configs", "demo.py"), **kwargs) == out

@@ -46,7 +46,7 @@ ARGS = (
     "--config.toyworld.eval_splits=('id',)",
     "--config.train.log_every=1",
     "--config.train.checkpoint_every=2",
-    "--config.train.tensorboard=False",
+    "--config.train.loggers=",
     "--config.vae.preset=micro",
     "--config.train.fast_compile=True",
 )

@@ -23,7 +23,7 @@ from tests.helpers import REPO, config_file, demo_config, xla_flags
 # tests.helpers.demo_config() (the demo_checkpoint fixture's run) as command-line flags
 SAME_RUN = ("--config.toyworld.episodes=6", "--config.toyworld.eval_episodes=1", "--config.train.num_steps=4",
             "--config.mesh.data=2", "--config.train.log_every=2", "--config.train.checkpoint_every=4",
-            "--config.train.async_checkpoint=False", "--config.train.tensorboard=False",
+            "--config.train.async_checkpoint=False", "--config.train.loggers=",
             "--config.train.fast_compile=True", "--config.train.compilation_cache=")  # fmt: skip
 
 

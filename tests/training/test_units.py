@@ -186,7 +186,7 @@ def test_loop_aborts_on_consecutive_nonfinite_steps_between_log_steps(tmp_path):
 
     config = base_config()
     config.train.update(
-        num_steps=50, batch_size=8, log_every=100, checkpoint_every=100, max_nonfinite=3, tensorboard=False
+        num_steps=50, batch_size=8, log_every=100, checkpoint_every=100, max_nonfinite=3, loggers=""
     )
     config.train.compilation_cache = ""
     config.optim.update(video_lr=1e-2, action_lr=1e-2, weight_decay_video=0.0, weight_decay_action=0.0)
