@@ -21,6 +21,7 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
+import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
@@ -124,7 +125,8 @@ class OpenpiPolicyServer:
                 timing["prev_total_ms"] = prev_total_ms
             await ws.send(packb({"actions": out["actions"], "server_timing": timing}))
             prev_total_ms = (time.perf_counter() - t0) * 1e3
-            log.info("openpi %s -> actions %s in %.1f ms", peer, out["actions"].shape, prev_total_ms)
+            shape = [np.shape(a) for a in out["actions"]] if isinstance(out["actions"], list) else out["actions"].shape
+            log.info("openpi %s -> actions %s in %.1f ms", peer, shape, prev_total_ms)
             self._count()
 
     def _count(self) -> None:

@@ -2,10 +2,13 @@
 and check it, on batch sizes compiled at start-up.
 
 A request (HTTP body or openpi observation after its key map) is a map ``{image: uint8 [B, H, W, 3] or
-[H, W, 3], state: float [B, Ds] or [Ds] (exactly the embodiment's Ds), instruction: str | [str] (or
-instruction_id: int | int [B]), embodiment: name | id (or embodiment_id), seed?: int}`` with
-``B <= limits.max_batch``. The answer is ``{actions: float32 [B, K, Da] (or [K, Da]) in the embodiment's raw
-units, embodiment: name, server_timing: {queue_ms, infer_ms}}``. A batch is padded to the next compiled size
+[H, W, 3], state: float [B, Ds] or [Ds], instruction: str | [str] (or instruction_id: int | int [B]),
+embodiment: name | id | [B] names or ids (or embodiment_id, e.g. ``Policy.example_observation``'s int [B]),
+seed?: int}`` with ``B <= limits.max_batch``; ``Ds`` is the rows' largest state width or the policy's padded
+one (each row reads its embodiment's first values). The answer is ``{actions, embodiment, server_timing:
+{queue_ms, infer_ms}}``: ``actions`` float32 ``[B, K, Da]`` (or ``[K, Da]``) in raw units when every row has one
+action width, else a list of one ``[K, Da_i]`` array per row; ``embodiment`` the name, or a list per row when the
+request gave one per row. A batch is padded to the next compiled size
 (repeating its first row, zero noise), so no request compiles; non-finite actions are a ``ServerError``.
 """
 
@@ -27,18 +30,29 @@ def _scalar(value):
     return value.item() if isinstance(value, np.generic | np.ndarray) and np.ndim(value) == 0 else value
 
 
-def _embodiment(policy, payload: dict):
-    key = "embodiment" if "embodiment" in payload else "embodiment_id" if "embodiment_id" in payload else None
-    if key is None:
-        raise RequestError("missing 'embodiment' (name or id)")
-    value = _scalar(payload[key])
+def _embodiment_of(policy, value):
+    value = _scalar(value)
     by_name = {e.name: e for e in policy.embodiments.values()}
-    known = {e.name: e.embodiment_id for e in policy.embodiments.values()}
     if isinstance(value, str) and value in by_name:
         return by_name[value]
     if isinstance(value, int) and not isinstance(value, bool) and value in policy.embodiments:
         return policy.embodiments[value]
+    known = {e.name: e.embodiment_id for e in policy.embodiments.values()}
     raise RequestError(f"unknown embodiment {value!r}; known (name: id) {known}")
+
+
+def _embodiments(policy, payload: dict, b: int, batched: bool) -> tuple[list, bool]:
+    """The embodiment of every row -> ``(assets per row, per_row)``: one name or id for all rows, or (batched
+    requests) a list / integer array of ``B``, one per row, as ``Policy.sample_actions`` takes."""
+    key = "embodiment" if "embodiment" in payload else "embodiment_id" if "embodiment_id" in payload else None
+    if key is None:
+        raise RequestError("missing 'embodiment' (name or id, or one per row)")
+    value = payload[key]
+    if isinstance(value, np.ndarray) and value.ndim == 1 or isinstance(value, list | tuple):
+        if not batched or len(value) != b:
+            raise RequestError(f"'{key}' per row must hold {b} names or ids (one per image row), got {len(value)}")
+        return [_embodiment_of(policy, v) for v in value], True
+    return [_embodiment_of(policy, value)] * b, False
 
 
 def _image(payload: dict, max_batch: int) -> tuple[np.ndarray, bool]:
@@ -78,9 +92,9 @@ def _instruction(policy, payload: dict, b: int) -> dict:
     return {"instruction": list(texts)}
 
 
-def parse_request(policy, payload, max_batch: int) -> tuple[dict, bool, int | None, object]:
-    """Validate a decoded request -> ``(policy observation, batched, seed, embodiment assets)``; the batch size
-    is checked before anything is allocated."""
+def parse_request(policy, payload, max_batch: int) -> tuple[dict, bool, int | None, list, bool]:
+    """Validate a decoded request -> ``(policy observation, batched, seed, embodiment assets per row, per_row)``;
+    the batch size is checked before anything is allocated."""
     if not isinstance(payload, dict):
         raise RequestError(f"request must be a msgpack map, got {type(payload).__name__}")
     unknown = sorted(set(payload) - KEYS, key=str)
@@ -88,26 +102,29 @@ def parse_request(policy, payload, max_batch: int) -> tuple[dict, bool, int | No
         raise RequestError(f"unknown request keys {unknown}; allowed {sorted(KEYS)}")
     image, batched = _image(payload, max_batch)
     b = image.shape[0]
-    emb = _embodiment(policy, payload)
+    embs, per_row = _embodiments(policy, payload, b, batched)
     state = payload.get("state")
     if not isinstance(state, np.ndarray) or state.dtype.kind != "f":
         got = state.dtype if isinstance(state, np.ndarray) else type(state).__name__
         raise RequestError(f"'state' must be a float32/float64 array, got {got}")
-    want = (b, emb.state_dim) if batched else (emb.state_dim,)
-    if state.shape != want:
-        raise RequestError(f"'state' must be {list(want)} for embodiment {emb.name!r}, got {list(state.shape)}")
+    # each row reads its embodiment's first Ds values: the rows' widest state, or the policy's padded width
+    widths = {max(e.state_dim for e in embs), policy.state_dim}
+    names = sorted({e.name for e in embs})
+    if (state.shape[:-1] != ((b,) if batched else ())) or state.shape[-1:] not in [(w,) for w in widths]:
+        want = " or ".join(str([b, w] if batched else [w]) for w in sorted(widths))
+        raise RequestError(f"'state' must be {want} for embodiment(s) {names}, got {list(state.shape)}")
     if not np.all(np.isfinite(state)):
         raise RequestError("'state' holds NaN or Inf")
     obs = {
         "image": image,
-        "state": state.reshape(b, emb.state_dim).astype(np.float32),
-        "embodiment_id": np.full((b,), emb.embodiment_id, np.int32),
+        "state": state.reshape(b, -1).astype(np.float32),
+        "embodiment_id": np.asarray([e.embodiment_id for e in embs], np.int32),
         **_instruction(policy, payload, b),
     }
     seed = _scalar(payload.get("seed"))
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
         raise RequestError(f"'seed' must be a non-negative integer, got {seed!r}")
-    return obs, batched, seed, emb
+    return obs, batched, seed, embs, per_row
 
 
 def _pad(obs: dict, n: int) -> dict:
@@ -176,7 +193,7 @@ class ServedPolicy:
 
     def infer(self, payload) -> dict:
         """A decoded request -> its answer (see the module docstring)."""
-        obs, batched, seed, emb = parse_request(self.policy, payload, self.limits.max_batch)
+        obs, batched, seed, embs, per_row = parse_request(self.policy, payload, self.limits.max_batch)
         b = obs["image"].shape[0]
         a_noise, v_noise = self._noise(b, seed)
         size = next(s for s in self.batch_sizes if s >= b)
@@ -192,20 +209,25 @@ class ServedPolicy:
             except ValueError as err:  # the policy's own input checks (e.g. an over-long hashed instruction)
                 raise RequestError(str(err)) from err
             t2 = time.perf_counter()
-        actions = self._checked(normalized[:b], emb)
+        rows = [self._checked(normalized[i], e) for i, e in enumerate(embs)]
+        if len({r.shape for r in rows}) == 1:  # one action width: one array [B, K, Da]
+            actions = np.stack(rows) if batched else rows[0]
+        else:  # rows of different widths: one [K, Da_i] array per row
+            actions = rows
         timing = {"queue_ms": (t1 - t0) * 1e3, "infer_ms": (t2 - t1) * 1e3}
-        return {"actions": actions if batched else actions[0], "embodiment": emb.name, "server_timing": timing}
+        names = [e.name for e in embs]
+        return {"actions": actions, "embodiment": names if per_row else names[0], "server_timing": timing}
 
     def _checked(self, normalized: np.ndarray, emb) -> np.ndarray:
-        """Un-normalise ``[B, K, Da_max]`` -> float32 ``[B, K, Da]``; non-finite values are a ``ServerError``."""
+        """Un-normalise one row ``[K, Da_max]`` -> float32 ``[K, Da]``; non-finite values are a ``ServerError``."""
         bad = ~np.isfinite(normalized[..., : emb.action_dim])
         if bad.any():
             raise ServerError(
                 f"the model produced {int(bad.sum())} non-finite normalised action values (NaN/Inf) for embodiment "
                 f"{emb.name!r}: the checkpoint's weights or the inputs overflow"
             )
-        ids = np.full((len(normalized),), emb.embodiment_id)
-        actions = self.policy.unnormalize(normalized, ids)[..., : emb.action_dim].astype(np.float32)
+        ids = np.asarray([emb.embodiment_id])
+        actions = self.policy.unnormalize(normalized[None], ids)[0, :, : emb.action_dim].astype(np.float32)
         bad = ~np.isfinite(actions)
         if bad.any():
             raise ServerError(
