@@ -166,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         result = {"rows": result}
     elif args.what == "infer":
         sizes = tuple(int(x) for x in args.batch_sizes.split(","))
-        result = bench_infer(config, batch_sizes=sizes, warmup=args.warmup, iters=args.iters)
+        result = bench_infer(config, batch_sizes=sizes, warmup=args.warmup, iters=args.iters, topology=args.topology)
         text = format_infer(result, config)
     elif args.what == "data":
         from agra_jax.bench.data import bench_loader, format_loader  # the loader: grain, PyAV (not on the GPU image)

@@ -5,8 +5,9 @@ step must hold: the state (fp32 master parameters, Adam moments) and the frozen 
 their per-device shard shapes; the gradients (fp32, sharded like the parameters); the residuals the
 backward pass reads, per ``model.video_remat`` / ``model.head_remat`` policy, from the layer shapes; and the
 largest transients (one layer's attention working set, the VAE's full-resolution activations, the target
-encoder's attention, the gathered text rows), which are live one at a time. ``attention="cudnn"`` counts
-flash attention (no ``N x N`` matrix), ``"xla"`` the materialised ``[B, H, N, N]`` logits and probabilities.
+encoder's attention, the gathered text rows), which are live one at a time. ``attention="cudnn"`` (GPU) and
+``"splash"`` (TPU) count flash attention (no ``N x N`` matrix), ``"xla"`` the materialised ``[B, H, N, N]``
+logits and probabilities.
 
 Counts are per sample unless they say otherwise; ``B`` = per-device batch, ``P`` = video passes per sample
 (2 in ``joint``: the flow-matching pass and the sigma = 1 pass), ``N`` = video tokens, ``D`` the DiT width,
@@ -106,8 +107,8 @@ def memory_budget(
     ``abstract_state`` / ``frozen``: sharded abstract trees (``ShapeDtypeStruct`` with a sharding); the remat
     policies default to ``config.model``'s.
     """
-    if attention not in ("xla", "cudnn"):
-        raise ValueError(f"attention={attention!r}: 'xla' or 'cudnn'")
+    if attention not in ("xla", "cudnn", "splash"):
+        raise ValueError(f"attention={attention!r}: 'xla', 'cudnn' or 'splash'")
     cfg, v, br, act = task.cfg, task.cfg.video, task.cfg.bridge, task.cfg.action
     b = int(per_device_batch)
     t, h, w = task.latent_grid
@@ -195,7 +196,7 @@ def memory_budget(
         images = b * t
         tokens = (enc.image_size[0] // enc.patch_size) * (enc.image_size[1] // enc.patch_size) + 1 + enc.num_registers
         ea = _itemsize(enc.dtype)
-        enc_attn = "cudnn" if attention == "cudnn" and enc.attention_impl in ("cudnn", "auto") else "xla"
+        enc_attn = attention if attention != "xla" and enc.attention_impl in (attention, "auto") else "xla"
         attn = images * enc.num_heads * tokens * tokens * (4 + ea) if enc_attn == "xla" else 0
         add(
             f"target encoder ({enc.family}, {enc_attn} attention), one layer",

@@ -22,6 +22,8 @@ import numpy as np
 
 from agra_jax.bench.common import time_calls
 from agra_jax.bench.synthetic import zero_arrays
+from agra_jax.bench.topology import hbm_gb, topology_devices
+from agra_jax.bench.train import memory_figures
 from agra_jax.config.typed import wam_config_from
 from agra_jax.models import vae as vae_lib
 from agra_jax.models.wam import abstract_params, sample_actions
@@ -30,15 +32,17 @@ from agra_jax.training.loop import compiler_options
 
 class InferBench:
     """Zero weights and jitted ``sample_actions`` (from latents; with the VAE encode) of ``config``; :meth:`row`
-    compiles and times one batch size. The VAE's weights are made on the first ``with_vae`` row."""
+    compiles and times one batch size. The VAE's weights are made on the first ``with_vae`` row. With ``device``
+    (one chip of a compile-only TPU topology, :mod:`agra_jax.bench.topology`) everything stays abstract:
+    :meth:`compile_row` compiles for it and reports memory, nothing runs."""
 
-    def __init__(self, config):
-        self.config = config
+    def __init__(self, config, device=None):
+        self.config, self.device = config, device
         self.cfg = wam_config_from(config)
         self.vae_cfg = vae_lib.vae_config(config.vae.preset, param_dtype=config.vae.dtype, dtype=config.vae.dtype)
         h, w = config.data.image_size
         self.latent = self.vae_cfg.latent_shape((1, config.data.num_frames, h, w, 3))[1:4]
-        self.params = zero_arrays(abstract_params(self.cfg))
+        self.params = abstract_params(self.cfg) if device is not None else zero_arrays(abstract_params(self.cfg))
         self.vae_params = None
         cfg, vae = self.cfg, vae_lib.WanVAE(self.vae_cfg)
 
@@ -71,6 +75,29 @@ class InferBench:
         )
         return obs, jnp.asarray(g.integers(0, 256, (b, h, w, 3), dtype=np.uint8)), rest
 
+    def _abstract_vae_params(self):
+        init = lambda: nn.meta.unbox(vae_lib.init_vae(self.vae_cfg, jax.random.PRNGKey(0))[1])  # noqa: E731
+        return jax.eval_shape(init)
+
+    def compile_row(self, b: int, *, with_vae: bool, compile_options=None) -> dict:
+        """``{"batch_size", "compile_s": {...}, "memory": {"model"[, "with_vae"]: memory figures}}`` of the programs
+        compiled for ``self.device`` from abstract inputs (GB on that chip)."""
+        sharding = jax.sharding.SingleDeviceSharding(self.device)
+        on_chip = lambda tree: jax.tree_util.tree_map(  # noqa: E731
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), tree
+        )
+        obs, image, rest = jax.eval_shape(lambda: self._inputs(b, 0))
+        programs = {"model": (self.model_jit, (self.params, obs, *rest))}
+        if with_vae:
+            programs["with_vae"] = (self.policy_jit, (self.params, self._abstract_vae_params(), image, *rest))
+        row: dict[str, Any] = {"batch_size": b, "compile_s": {}, "memory": {}}
+        for name, (fn, args) in programs.items():
+            t0 = time.perf_counter()
+            compiled = fn.lower(*on_chip(args)).compile(compile_options)
+            row["compile_s"][name] = time.perf_counter() - t0
+            row["memory"][name] = memory_figures(compiled)
+        return row
+
     def row(self, b: int, *, with_vae: bool, warmup: int, iters: int, seed: int = 0, compile_options=None) -> dict:
         """``{"batch_size", "compile_s": {"model"[, "with_vae"]}, "model": timing[, "with_vae": timing],
         "chunks_per_s"}`` (seconds; ``chunks_per_s`` of the last figure measured)."""
@@ -83,8 +110,7 @@ class InferBench:
         row["model"] = time_calls(_runner(model_c, *model_args), warmup=warmup, iters=iters)
         if with_vae:
             if self.vae_params is None:
-                init = lambda: nn.meta.unbox(vae_lib.init_vae(self.vae_cfg, jax.random.PRNGKey(0))[1])  # noqa: E731
-                self.vae_params = zero_arrays(jax.eval_shape(init))
+                self.vae_params = zero_arrays(self._abstract_vae_params())
             full_args = (self.params, self.vae_params, image, *rest)
             t0 = time.perf_counter()
             full_c = self.policy_jit.lower(*full_args).compile(compile_options)
@@ -103,9 +129,15 @@ def bench_infer(
     seed: int = 0,
     compile_options: dict | None = None,
     with_vae: bool = True,
+    topology: str | None = None,
 ) -> list[dict[str, Any]]:
     """One :meth:`InferBench.row` per batch size. ``compile_options`` go to XLA (default: the training loop's,
-    fast with ``train.fast_compile``)."""
+    fast with ``train.fast_compile``). ``topology``: compiled for one chip of that TPU topology instead
+    (:meth:`InferBench.compile_row`, nothing timed)."""
+    if topology:
+        bench = InferBench(config, device=topology_devices(topology)[0])
+        rows = [bench.compile_row(b, with_vae=with_vae, compile_options=compile_options) for b in batch_sizes]
+        return [dict(r, topology=topology, hbm_gb=hbm_gb(topology)) for r in rows]
     bench = InferBench(config)
     return [
         bench.row(b, with_vae=with_vae, warmup=warmup, iters=iters, seed=seed, compile_options=compile_options)
@@ -118,6 +150,14 @@ def _runner(fn, *args):
 
 
 def format_infer(rows: list[dict], config) -> str:
+    if rows and rows[0].get("topology"):
+        out = [f"sample_actions ({config.name}) compiled for one chip of {rows[0]['topology']} (libtpu, not run)"]
+        for r in rows:
+            parts = [
+                f"{k} peak {m['peak_gb']:.2f} GB (compile {r['compile_s'][k]:.1f} s)" for k, m in r["memory"].items()
+            ]
+            out.append(f"batch {r['batch_size']}: " + "; ".join(parts) + f" of {r['hbm_gb']:.0f} GB")
+        return "\n".join(out)
     out = [f"sample_actions ({config.name}, {jax.default_backend()}: {jax.devices()[0].device_kind}), median latency"]
     for r in rows:
         m = r["model"]

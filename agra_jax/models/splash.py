@@ -34,7 +34,6 @@ def _round_up(n: int, m: int) -> int:
     return -(-n // m) * m
 
 
-@functools.lru_cache(maxsize=64)
 def _kernel(heads: int, nq: int, nk: int, bq: int, bk: int, interpret: bool):
     from jax.experimental.pallas.ops.tpu.splash_attention import splash_attention_kernel as sk
     from jax.experimental.pallas.ops.tpu.splash_attention import splash_attention_mask as sm

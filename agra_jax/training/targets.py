@@ -44,7 +44,12 @@ class TargetSpec:
             return TargetSpec(kind, wam_cfg.target_dim, instructed_weight=weight)
         size = target_cfg.size or DEFAULT_SIZE[kind]
         side = int(target_cfg.image_size)
-        common = dict(image_size=(side, side), dtype=target_cfg.dtype, param_dtype=target_cfg.dtype)
+        common = dict(
+            image_size=(side, side),
+            dtype=target_cfg.dtype,
+            param_dtype=target_cfg.dtype,
+            attention_impl=wam_cfg.video.attention_impl,  # model.attention_impl: every attention of the step
+        )
         if kind == "dinov2":
             if size == "tiny":  # CPU demo/test size, random init
                 d = wam_cfg.target_dim
