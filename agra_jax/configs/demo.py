@@ -10,8 +10,7 @@ with another ``model.preset`` pass ``--config.init.video_dit= --config.init.allo
 """
 
 from agra_jax.config.base import base_config, parse_arg
-from agra_jax.demo.fit_vae import MICRO_VAE
-from agra_jax.demo.pretrain_video import MICRO_COSMOS
+from agra_jax.demo import MICRO_COSMOS, MICRO_VAE
 
 
 def get_config(arg: str | None = None):

@@ -35,7 +35,6 @@ from agra_jax.toyworld.env import ToyWorldEnv
 from agra_jax.toyworld.expert import expert_episode
 from agra_jax.toyworld.world import CLASSES
 
-MICRO_VAE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "micro_vae")
 FOREGROUND = np.arange(len(CLASSES)) >= CLASSES.index("robot")  # by class id: robot, box, the shapes
 
 

@@ -39,9 +39,7 @@ import tempfile
 from collections.abc import Sequence
 
 from agra_jax import cli
-
-MICRO_COSMOS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "micro_cosmos")
-
+from agra_jax.demo import MICRO_COSMOS
 
 GROUNDING = 2.0  # lambda_agra of the text-grounding term
 INSTRUCTED_WEIGHT = 20.0  # the instructed object / box fractions x this (an object covers ~1/5 of ~2 of 48 tokens)

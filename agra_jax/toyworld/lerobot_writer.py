@@ -25,7 +25,6 @@ from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
-import av
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -79,6 +78,8 @@ COLUMNS = (
 def encode_video(path: Path, frames: np.ndarray, fps: int, crf: int = 0, pix_fmt: str = "yuv444p") -> None:
     """h264 via PyAV; frame ``i`` gets pts ``i`` in time base ``1/fps``. ``crf=0`` is lossless in YUV."""
     path.parent.mkdir(parents=True, exist_ok=True)
+    import av  # PyAV only where videos are written: the toy world's readers (the benchmarks' targets) need none
+
     with av.open(str(path), "w") as container:
         stream = container.add_stream("libx264", rate=fps)
         stream.width, stream.height, stream.pix_fmt = frames.shape[2], frames.shape[1], pix_fmt

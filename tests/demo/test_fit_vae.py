@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from agra_jax.convert.export import export_vae
-from agra_jax.demo.fit_vae import FOREGROUND, MICRO_VAE, expert_clips, fit, standardize
+from agra_jax.demo import MICRO_VAE
+from agra_jax.demo.fit_vae import FOREGROUND, expert_clips, fit, standardize
 from agra_jax.models import vae as vae_lib
 from agra_jax.toyworld.env import ToyWorldEnv
 from agra_jax.training.frozen import vae_params

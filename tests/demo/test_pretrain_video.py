@@ -14,9 +14,8 @@ import numpy as np
 import pytest
 
 from agra_jax.data.hashed_text import hashed_text_table
-from agra_jax.demo import pretrain_video
-from agra_jax.demo.fit_vae import MICRO_VAE
-from agra_jax.demo.pretrain_video import MICRO_COSMOS, train_command
+from agra_jax.demo import MICRO_COSMOS, MICRO_VAE, pretrain_video
+from agra_jax.demo.pretrain_video import train_command
 from agra_jax.models import flow, losses
 from agra_jax.models import vae as vae_lib
 from agra_jax.models.video_dit import VideoDiT

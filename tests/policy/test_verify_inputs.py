@@ -15,7 +15,7 @@ from agra_jax.config.errors import InputChangedError
 from agra_jax.config.saved import saved_config
 from agra_jax.data.hashed_text import hashed_text_table
 from agra_jax.data.text import save_text_cache
-from agra_jax.demo.fit_vae import MICRO_VAE
+from agra_jax.demo import MICRO_VAE
 from agra_jax.policy import load_policy
 from agra_jax.training.fingerprints import run_fingerprints
 

@@ -13,7 +13,7 @@ transformers = pytest.importorskip("transformers")
 
 from agra_jax.config.errors import ConfigError  # noqa: E402
 from agra_jax.convert import cosmos  # noqa: E402
-from agra_jax.demo.pretrain_video import MICRO_COSMOS  # noqa: E402
+from agra_jax.demo import MICRO_COSMOS  # noqa: E402
 from agra_jax.models import vae as vae_lib  # noqa: E402
 from agra_jax.models.wam_config import wam_config  # noqa: E402
 from agra_jax.training.frozen import target_params, vae_params  # noqa: E402
