@@ -1,10 +1,13 @@
-"""Every ``python -m agra_jax...`` command line of the README's bash blocks, run (issue 24 item 7).
+"""Every ``python -m agra_jax...`` command line of the README's bash blocks, run (issue 24 item 7; issue 33
+items 1, 8).
 
-Placeholders become the miniature fixtures (``WORKDIR``: the toy-world demo run for the toy-world tools, the
+The laptop real path (``readme.TINY``) runs as written, in order, from outside the checkout, ``DIR`` and
+``WORKDIR`` substituted (and the port: a free one): :func:`test_tiny_real_path`. Every other command runs alone:
+placeholders become the miniature fixtures (``WORKDIR``: the toy-world demo run for the toy-world tools, the
 ``configs/real.py:scale=tiny`` run for the real path; ``DIR``: a fresh directory; ``/weights/...`` and
-``/data/...``: :mod:`tests.e2e.layouts`'s directories); ``configs/real.py`` / ``sim.py`` get ``scale=tiny``; the
-extra arguments of :data:`BOUNDED` shrink steps and episodes (a later flag wins). ``serve`` is started, asked
-once and stopped. A README command the table does not know, or a table entry the README lost, fails the test.
+``/data/...``: the layouts tool's directories); ``configs/real.py`` / ``sim.py`` get ``scale=tiny``; the extra
+arguments of :data:`BOUNDED` shrink steps and episodes (a later flag wins). ``serve`` is started, asked once and
+stopped. A README command the table does not know, or a table entry the README lost, fails the test.
 """
 
 from __future__ import annotations
@@ -15,26 +18,19 @@ import os
 import pathlib
 import re
 import shlex
-import socket
 
 import numpy as np
 import pytest
 
-from agra_jax.data.synthetic import TASKS
-from tests.e2e import cli
-from tests.helpers import REPO, once_per_run, rel_err
+from tests.e2e import cli, readme
+from tests.e2e.readme import substitute
+from tests.helpers import REPO, config_file, once_per_run, rel_err
 
 
 def readme_commands(text: str) -> list[list[str]]:
-    """The ``python -m agra_jax...`` (and ``tests.e2e.layouts``) lines of the ``bash`` blocks, continuations joined,
-    comments cut, as argv."""
-    out = []
-    for block in re.findall(r"```bash\n(.*?)```", text, re.S):
-        for line in re.sub(r"\\\n\s*", " ", block).splitlines():
-            line = line.split("  #")[0].strip()
-            if line.startswith(("python -m agra_jax", "python -m tests.e2e")):
-                out.append(shlex.split(line)[1:])
-    return out
+    """The ``python -m agra_jax...`` lines of the ``bash`` blocks outside the laptop real path, as argv."""
+    lines = readme.commands(readme.without_section(text, readme.TINY))
+    return [shlex.split(line)[1:] for line in lines if line.startswith("python -m agra_jax")]
 
 
 def command_key(argv: list[str]) -> str:
@@ -65,18 +61,13 @@ TOY_TRAIN = (
 )
 ROBOT_SOURCES = '--config.data.sources=[{{"name": "robot", "format": "lerobot", "path": "{robot}"}}]'
 # Producers first (their WORKDIR feeds the rest), in this order.
-TOY_PRODUCER, REAL_PRODUCERS = "agra_jax.train demo.py", ("agra_jax.data.stats", "agra_jax.data.embed_text",
+TOY_PRODUCER, REAL_PRODUCERS = "agra_jax.train demo.py", ("agra_jax.data.stats", "agra_jax.data.embed_text real.py",
                                                          "agra_jax.train real.py")  # fmt: skip
 BOUNDED: dict[str, Bounded] = {
     "agra_jax.train demo.py": Bounded("toy", TOY_TRAIN, ("WORKDIR/checkpoints/2/params", "WORKDIR/eval")),
     "agra_jax.data.stats": Bounded("real", (), ("WORKDIR/stats.json",)),
-    "agra_jax.data.embed_text": Bounded("real", ("--max_length=64",), ("WORKDIR/text/embeddings.npy",)),
-    "agra_jax.train real.py": Bounded(
-        "real",
-        ("--config.train.num_steps=2", "--config.train.checkpoint_every=2", "--config.train.compilation_cache={cache}"),
-        ("WORKDIR/checkpoints/2/params", "WORKDIR/config.json"),
-    ),  # fmt: skip
-    "tests.e2e.layouts": Bounded("", (), ("DIR/layouts.json", "DIR/cosmos/config.json", "DIR/qwen/tokenizer.json")),
+    "agra_jax.data.embed_text real.py": Bounded("real", (), ("WORKDIR/text/embeddings.npy",)),
+    "agra_jax.train real.py": Bounded("real", (), ("WORKDIR/checkpoints/4/params", "WORKDIR/config.json")),
     "agra_jax.toyworld": Bounded("", ("--episodes=2",), ("DIR/meta/info.json",)),
     "agra_jax.demo.fit_vae": Bounded("", ("--steps=2", "--episodes=2", "--batch=2"), ("DIR/config.json",)),
     "agra_jax.demo.pretrain_video": Bounded(
@@ -111,7 +102,7 @@ BOUNDED: dict[str, Bounded] = {
     "agra_jax.bench vae demo.py": Bounded("", ("--iters=1",)),
 }
 COMMANDS = {command_key(argv): argv for argv in readme_commands((REPO / "README.md").read_text())}
-WEIGHTS = {  # README placeholder -> tests.e2e.layouts key
+WEIGHTS = {  # README placeholder -> agra_jax.layouts key
     "/weights/Cosmos-Predict2.5-2B/transformer": "cosmos",
     "/weights/Wan2.1-T2V-1.3B-Diffusers/vae": "wan_vae",
     "/weights/dinov2-large": "dinov2",
@@ -127,13 +118,6 @@ def test_readme_and_table_list_the_same_commands():
     assert len(COMMANDS) == len(readme_commands((REPO / "README.md").read_text())), "two README commands share a key"
     assert sorted(set(COMMANDS) - set(BOUNDED)) == [], "README commands without a bounded form in BOUNDED"
     assert sorted(set(BOUNDED) - set(COMMANDS)) == [], "BOUNDED entries whose command left the README"
-
-
-def substitute(text: str, subs: dict[str, str]) -> str:
-    """Replace each placeholder where it stands alone (``DIR`` is not the tail of ``WORKDIR``)."""
-    for placeholder, value in subs.items():
-        text = re.sub(rf"(?<![A-Za-z_.-]){re.escape(placeholder)}(?![A-Za-z_.-])", value, text)
-    return text
 
 
 def bounded_argv(key: str, subs: dict[str, str], fill: dict[str, str]) -> list[str]:
@@ -156,9 +140,7 @@ def places(miniature, tmp_path_factory) -> dict:
 
 
 def _places(miniature: dict[str, str], root: pathlib.Path) -> dict:
-    instructions = root / "instructions.json"  # a user's list of the data's instructions
-    instructions.write_text(json.dumps(TASKS))
-    common = {p: miniature[k] for p, k in WEIGHTS.items()} | {"/data/instructions.json": str(instructions)}
+    common = {p: miniature[k] for p, k in WEIGHTS.items()}
     toy, real = str(root / "toy"), str(root / "real")
     fill = {"cache": cli.xla_cache(), "robot": miniature["robot"], "stats": f"{real}/stats.json"}
     return {"root": str(root), "common": common, "toy": toy, "real": real, "fill": fill}
@@ -190,9 +172,44 @@ def toy_workdir(places, tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def real_workdir(places, tmp_path_factory):
+def tiny_path(miniature, tmp_path_factory) -> dict[str, str]:
+    """The laptop real path as written, in order, after its layouts line (the ``miniature`` fixture ran that one,
+    ``DIR`` its output): ``{workdir, log}`` (once per test run)."""
+
+    def produce(root: str) -> dict[str, str]:
+        inputs = os.path.dirname(miniature["robot"])
+        out = {"workdir": os.path.join(root, "work"), "log": os.path.join(root, "tiny_path.log")}
+        readme.run_tiny(readme.tiny_commands()[1:], inputs, out["workdir"], out["log"])
+        return out
+
+    return once_per_run(tmp_path_factory, "readme_tiny", produce)
+
+
+TINY_STEPS = {"video_only": 3, "joint": 4, "head_finetune": 2}  # configs/real.py TINY_STAGE_STEPS
+
+
+def test_tiny_real_path(tiny_path):
+    """Every stage checkpointed, eval's json, an action chunk from the served policy, the PyTorch export."""
+    work = tiny_path["workdir"]
+    for stage, step in TINY_STEPS.items():
+        assert os.path.isdir(f"{work}/{stage}/checkpoints/{step}/params"), f"{stage}: no checkpoint at step {step}"
+    with open(f"{work}/head_finetune/eval/eval_offline.json") as fh:
+        assert np.isfinite(json.load(fh)["offline"]["normalized"]["mse"])
+    for path in ("video_dit/config.json", "vae/config.json", "policy"):
+        assert os.path.exists(f"{work}/torch/{path}"), f"to-torch wrote no {path}"
+    with open(tiny_path["log"]) as fh:
+        log = fh.read()
+    client = re.search(r"^\+ python -c .*?\n(\[\[.*?\]\])\n", log, re.S | re.M)
+    assert client, f"the client printed no action chunk\n{cli.tail(tiny_path['log'])}"
+    actions = np.array([[float(x) for x in row.split()] for row in re.findall(r"\[([^\[\]]+)\]", client[1])])
+    horizon = config_file("real", "scale=tiny").data.action_horizon
+    assert actions.shape == (horizon, 4) and np.isfinite(actions).all()  # K x the LeRobot set's 4 action dims
+
+
+@pytest.fixture(scope="session")
+def real_workdir(places, tiny_path, tmp_path_factory):
     """The README's stats, embed_text and real training commands, in that order: the real path's WORKDIR (once
-    per test run)."""
+    per test run; after the laptop path, whose compiled programs the persistent cache then holds)."""
 
     def produce(unused: str) -> str:
         for key in REAL_PRODUCERS:
@@ -223,9 +240,7 @@ def test_serve_command(places, real_workdir):
     """The README's serve line on the real-path WORKDIR: it answers ``/infer`` for an instruction of the data."""
     from agra_jax.serving.client import PolicyClient
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = readme.free_port()
     subs = {"WORKDIR": real_workdir, **places["common"]}
     argv = [a if a != "8000" else str(port) for a in bounded_argv("agra_jax.serve", subs, places["fill"])]
     assert str(port) in argv, "the README's serve line no longer has `--port 8000`"
@@ -248,18 +263,26 @@ def test_serve_command(places, real_workdir):
         proc.wait(timeout=60)
 
 
-def test_readme_policy_parity_block(real_workdir, places, tmp_path):
+# The bounds the README's export section states (measured 1.2-3.5e-6 and 0.9-4.0e-3 over 3 seeds, 2026-12-22).
+PARITY = {"float32": 1e-5, "bfloat16": 1e-2}
+
+
+def test_readme_policy_parity_block(tiny_path, tmp_path):
     """The README's Python block comparing the JAX and the exported PyTorch policy runs as written (WORKDIR: the
-    real-path run; DIR: its fp32 ``to-torch`` export) and the two agree as it says."""
-    blocks = re.findall(r"```python\n(.*?)```", (REPO / "README.md").read_text(), re.S)
+    laptop path's last stage; DIR: its ``to-torch`` export, fp32 as the README's line, and a bf16 one) and the
+    two agree within what the README states for each dtype."""
+    blocks = re.findall(r"```python\n(.*?)```", readme.text(), re.S)
     block = next((b for b in blocks if "load_torch_policy" in b), None)
     assert block, "the README lost its JAX-vs-PyTorch policy block"
-    export = str(tmp_path / "export")
-    cli.run(["-m", "agra_jax.convert", "to-torch", f"--checkpoint={real_workdir}", f"--out={export}"], f"{export}.log")
-    *body, last = substitute(block, {"WORKDIR": real_workdir, "DIR": export}).strip().splitlines()
-    namespace: dict = {}
-    exec("\n".join(body), namespace)  # noqa: S102 -- the README's own code
-    jax_actions, torch_actions = eval(last.split("  #")[0], namespace)  # noqa: S307
-    err = rel_err(torch_actions, jax_actions)
-    print(f"\nREADME block, PyTorch vs JAX policy (scale=tiny real run): action rel err {err:.2e}")
-    assert np.isfinite(jax_actions).all() and err < 1e-5
+    work = tiny_path["workdir"]
+    checkpoint, bf16 = f"{work}/head_finetune", str(tmp_path / "bf16")
+    cli.run(["-m", "agra_jax.convert", "to-torch", f"--checkpoint={checkpoint}", f"--out={bf16}", "--dtype=bfloat16"],
+            f"{bf16}.log")  # fmt: skip
+    for dtype, export in (("float32", f"{work}/torch"), ("bfloat16", bf16)):
+        *body, last = substitute(block, {"WORKDIR": checkpoint, "DIR": export}).strip().splitlines()
+        namespace: dict = {}
+        exec("\n".join(body), namespace)  # noqa: S102 -- the README's own code
+        jax_actions, torch_actions = eval(last.split("  #")[0], namespace)  # noqa: S307
+        err = rel_err(torch_actions, jax_actions)
+        print(f"\nREADME block, PyTorch ({dtype} export) vs JAX policy (laptop real path): action rel err {err:.2e}")
+        assert np.isfinite(jax_actions).all() and err < PARITY[dtype], (dtype, err)
