@@ -79,22 +79,14 @@ def test_a_mesh_that_does_not_fill_the_chips_is_refused():
     assert proc.returncode == 2 and "train.batch_size=6" in proc.stderr and "= 4" in proc.stderr
 
 
-def test_without_libtpu_the_command_says_how_to_get_it(tmp_path):
-    """libtpu hidden (a module of that name that cannot be found): one line, exit 2."""
-    block = tmp_path / "block"
-    block.mkdir()
-    (block / "sitecustomize.py").write_text(
-        "import importlib.abc, sys\n"
-        "class _Block(importlib.abc.MetaPathFinder):\n"
-        "    def find_spec(self, name, path=None, target=None):\n"
-        "        if name == 'libtpu': raise ModuleNotFoundError('libtpu blocked')\n"
-        "sys.meta_path.insert(0, _Block())\n"
-    )
-    env = dict(os.environ, PYTHONPATH=f"{block}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
-    cmd = [sys.executable, "-m", "agra_jax.bench", "memory", "--topology=v5p:2x2x1"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=env, timeout=120)
-    assert proc.returncode == 2 and ".[tpu-aot]" in proc.stderr and "Traceback" not in proc.stderr
-    assert len(proc.stderr.strip().splitlines()) == 1
+def test_without_libtpu_the_command_says_how_to_get_it(monkeypatch, capsys):
+    """libtpu absent: one line naming the extra, exit 2, before anything is built."""
+    from agra_jax.bench import __main__ as bench_main
+
+    monkeypatch.setattr(bench_main, "have_libtpu", lambda: False)
+    assert bench_main.main(["memory", "--topology=v5p:2x2x1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and '.[tpu-aot]' in err and "--topology=v5p:2x2x1" in err
 
 
 def test_the_compiled_step_is_the_training_loops_step(monkeypatch, tmp_path):
@@ -114,7 +106,7 @@ def test_the_compiled_step_is_the_training_loops_step(monkeypatch, tmp_path):
         return original(loss_fn, *args, **kwargs)
 
     monkeypatch.setattr(loop, "make_train_step", spy)
-    config = load_config("configs/real.py", list(SMOKE_OVERRIDES))
+    config = load_config("configs/real.py", [*SMOKE_OVERRIDES, "--config.mesh.data=1"])
     setup = bench_train.StepSetup(config, str(tmp_path), donate=True)
     assert bench_train.jit_train_step is loop.jit_train_step
     assert len(made) == 1 and made[0].__func__ is type(setup.task).loss_fn
