@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import subprocess
 import sys
 
@@ -132,3 +133,21 @@ def test_stats_command_takes_json_sources(tmp_path):
                            f"--config.data.source={sources}", f"--out={out}"],
                           cwd=REPO, capture_output=True, text=True, timeout=300)  # fmt: skip
     assert typo.returncode != 0 and "override --config.data.source: data has no field 'source'" in typo.stderr
+
+
+def test_recipes_resolve_from_any_directory(tmp_path, monkeypatch):
+    """``real``, ``real.py``, ``configs/real.py``, ``agra_jax/configs/real.py``: the shipped file, from anywhere;
+    a file of that name where the user stands wins; an unknown name is refused naming the recipes."""
+    from agra_jax.config.loader import RECIPES, load_config, resolve_config
+
+    monkeypatch.chdir(tmp_path)
+    shipped = os.path.join(RECIPES, "real.py")
+    for form in ("real", "real.py", "configs/real.py", "./configs/real.py", "agra_jax/configs/real.py"):
+        assert resolve_config(f"{form}:scale=tiny") == f"{shipped}:scale=tiny", form
+    assert load_config("real:scale=tiny").text.max_tokens == 64
+    (tmp_path / "configs").mkdir()
+    (tmp_path / "configs" / "real.py").write_text("from agra_jax.configs.sim import get_config  # noqa: F401\n")
+    assert resolve_config("configs/real.py") == "configs/real.py" and load_config("configs/real.py").name == "sim"
+    assert resolve_config("other/real.py") == "other/real.py"
+    with pytest.raises(FileNotFoundError, match="shipped recipe: demo, real, sim"):
+        load_config("nope")
