@@ -33,6 +33,7 @@ from agra_jax.demo.recipe import evaluate as closed_loop
 from agra_jax.diagnostics.data import checkpoint_workdir, source_config
 from agra_jax.policy import load_policy, resolve_checkpoint
 from agra_jax.toyworld.lerobot_writer import write_dataset
+from agra_jax.training.metrics import Progress
 
 
 def _heldout_toyworld(policy, out: str, split: str, episodes: int, seed: int) -> str:
@@ -74,6 +75,7 @@ def offline_errors(policy, step_dir: str, data: str, *, episodes: int, window_st
     sq = {"normalized": np.zeros(k), "raw": np.zeros(k)}
     ab = {"normalized": np.zeros(k), "raw": np.zeros(k)}
     count = np.zeros(k)
+    progress = Progress(-(-len(windows) // batch), enabled=True, unit="batches")
     for start in range(0, len(windows), batch):
         part = windows[start : start + batch]
         images, states, truth, valid, texts = [], [], [], [], []
@@ -109,6 +111,8 @@ def offline_errors(policy, step_dir: str, data: str, *, episodes: int, window_st
             sq[unit] += ((err**2).mean(-1) * valid).sum(0)
             ab[unit] += (np.abs(err).mean(-1) * valid).sum(0)
         count += valid.sum(0)
+        progress.update(start // batch + 1, f"of {batch} windows (offline action error)")
+    progress.close()
     c = np.maximum(count, 1)
     report = {"data": cfg.path, "episodes": n_eps, "windows": len(windows), "window_stride": window_stride}
     for unit in ("normalized", "raw"):

@@ -85,11 +85,15 @@ def main(argv: list[str] | None = None) -> None:
         loopback = args.host == "localhost"
     if not loopback and args.api_key is None:
         log.warning("binding %s without --api_key: expose the policy server only on trusted networks", args.host)
+    print(f"loading {args.checkpoint}", flush=True)
     served = ServedPolicy(load_policy(args.checkpoint), limits, args.seed)
-    log.info("compiled batch sizes %s in %.1f s", list(served.batch_sizes), served.compile_s)
     server = make_server(served, args.protocol, args.host, args.port, args.api_key, obs_map)
     scheme = "ws" if args.protocol == "openpi" else "http"
-    log.info("serving %s on %s://%s:%d (%s)", args.checkpoint, scheme, args.host, server.port, args.protocol)
+    print(
+        f"ready: {args.protocol} on {scheme}://{args.host}:{server.port} (serving {args.checkpoint}; batch sizes "
+        f"{list(served.batch_sizes)} compiled in {served.compile_s:.1f} s)",
+        flush=True,
+    )
     try:
         server.serve(args.max_requests)
     except KeyboardInterrupt:

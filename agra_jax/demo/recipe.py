@@ -21,7 +21,7 @@ from agra_jax.demo.reliance import image_reliance
 from agra_jax.policy import load_policy
 from agra_jax.toyworld.env import rollout, save_rollout_grid
 from agra_jax.toyworld.lerobot_writer import write_dataset
-from agra_jax.training.metrics import parse_loggers
+from agra_jax.training.metrics import Progress, parse_loggers
 from agra_jax.training.multihost import barrier
 from agra_jax.training.wandb_run import log_evaluation
 
@@ -40,6 +40,7 @@ def prepare_toyworld_data(config, workdir: str) -> None:
     done_marker = os.path.join(root, "toyworld", "info.json")
     if jax.process_index() == 0 and not os.path.exists(done_marker):
         t0 = time.time()
+        log.info("writing %d toy-world expert episodes to %s", t.episodes, root)
         write_dataset(root, t.episodes, split=t.train_split, seed=t.data_seed, height=h, width=w, overwrite=True)
         log.info("wrote %d toy-world episodes to %s in %.1fs", t.episodes, root, time.time() - t0)
     stats_path = config.data.stats_path.replace("{workdir}", workdir)
@@ -85,7 +86,9 @@ def evaluate(
     h, w = policy.image_size
     os.makedirs(out_dir, exist_ok=True)
     report = {"checkpoint": checkpoint, "episodes": episodes, "seed": seed, "execute": execute, "splits": {}}
-    for split in splits:
+    progress = Progress(len(splits), enabled=True, unit="splits")
+    progress.update(0, f"closed loop, {episodes} episodes each")
+    for i, split in enumerate(splits):
         t0 = time.time()
         result = rollout(
             ClosedLoopPolicy(policy, execute, seed), split, episodes, seed=seed, horizon=horizon, height=h, width=w
@@ -103,6 +106,8 @@ def evaluate(
             "mean_length": float(np.mean(result.lengths)),
             "seconds": time.time() - t0,
         }
+        progress.update(i + 1, f"closed loop ({split} done)")
+        progress.close()
         print(
             f"{split:10s} success {result.success_rate:.3f} (grasped the instructed object {result.grasp_rate:.3f}"
             f" / any {result.grasp_any_rate:.3f}, reached an object {result.reach_any_rate:.3f},"

@@ -21,6 +21,7 @@ import time
 import numpy as np
 
 from agra_jax.serving.limits import Limits, RequestError, ServerError, TooLarge
+from agra_jax.training.metrics import Progress
 
 log = logging.getLogger("agra_jax.serve")
 KEYS = {"image", "state", "instruction", "instruction_id", "embodiment", "embodiment_id", "seed"}
@@ -153,7 +154,9 @@ class ServedPolicy:
     def _compile(self) -> float:
         """Run each served batch size once (both text paths), before any request arrives."""
         p, t0 = self.policy, time.perf_counter()
-        for b in self.batch_sizes:
+        progress = Progress(len(self.batch_sizes), enabled=True, unit="batch sizes compiled")
+        progress.update(0, f"(batch sizes {list(self.batch_sizes)}, before the port opens)")
+        for i, b in enumerate(self.batch_sizes):
             t = time.perf_counter()
             obs = p.example_observation(b)
             noise = {
@@ -163,7 +166,8 @@ class ServedPolicy:
             p.sample_normalized(obs, **noise)
             by_id = {k: v for k, v in obs.items() if k != "instruction"}
             p.sample_normalized({**by_id, "instruction_id": np.zeros((b,), np.int32)}, **noise)
-            log.info("compiled batch size %d in %.1f s", b, time.perf_counter() - t)
+            progress.update(i + 1, f"(batch size {b}: {time.perf_counter() - t:.1f} s)")
+        progress.close()
         return time.perf_counter() - t0
 
     def metadata(self) -> dict:

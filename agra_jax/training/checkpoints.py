@@ -28,6 +28,7 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 from orbax.checkpoint import type_handlers
+from orbax.checkpoint._src.serialization.type_handler_registry import GLOBAL_TYPE_HANDLER_REGISTRY
 
 from agra_jax.training.multihost import any_process_flagged, iterator_state_from_other_count
 
@@ -39,7 +40,8 @@ ASSETS_FORMAT = "agra_jax.policy_assets/1"
 def _register_array_handler() -> None:
     """jax.Array saves split across replicas only for slices >= ``REPLICA_PARALLEL_MIN_SLICE_BYTES``."""
     handler = type_handlers.ArrayHandler(min_slice_bytes_for_replica_parallel=REPLICA_PARALLEL_MIN_SLICE_BYTES)
-    type_handlers.register_type_handler(jax.Array, handler, override=True)
+    # the public register_type_handler logs a warning on every intended override; the registry's own add can say so
+    GLOBAL_TYPE_HANDLER_REGISTRY.add(jax.Array, handler, override=True, ignore_warnings=True)
 
 
 def _json_safe(tree: Any) -> Any:

@@ -134,10 +134,10 @@ class MetricWriter:
 
 
 class Progress:
-    """A one-line console progress bar with the latest loss and throughput."""
+    """A one-line console progress bar: done/total ``unit``, the rate, ``text`` (e.g. the latest loss), time left."""
 
-    def __init__(self, total: int, start: int = 0, enabled: bool | None = None):
-        self.total, self.start = total, start
+    def __init__(self, total: int, start: int = 0, enabled: bool | None = None, unit: str = "steps"):
+        self.total, self.start, self.unit = total, start, unit
         self.enabled = jax.process_index() == 0 if enabled is None else enabled
         self.t0 = time.time()
 
@@ -149,7 +149,7 @@ class Progress:
         rate = done / max(time.time() - self.t0, 1e-9)
         eta = (self.total - step) / max(rate, 1e-9)
         bar = "#" * int(30 * frac)
-        sys.stdout.write(f"\r[{bar:<30}] {step}/{self.total} {text} eta {eta:6.0f}s")
+        sys.stdout.write(f"\r[{bar:<30}] {step}/{self.total} {self.unit} {rate:.2f}/s {text} eta {eta:6.0f}s")
         sys.stdout.flush()
 
     def close(self) -> None:
