@@ -144,6 +144,8 @@ def base_config() -> ml_collections.ConfigDict:
     c.train.loggers = "tensorboard"
     c.train.fast_compile = False  # XLA optimisation off: faster compiles, slower steps (tests, CPU smoke runs)
     c.train.stop_after = 0  # >0: checkpoint and exit at this step (a time-sliced job); rerun to continue
+    # >0: resume from checkpoint step N, not the newest; newer steps are moved aside as <step>.superseded
+    c.train.resume_step = 0
     c.train.compilation_cache = "~/.cache/agra_jax/xla"  # persistent XLA cache ("" disables)
     c.train.profile_start = -1
     c.train.profile_steps = 5

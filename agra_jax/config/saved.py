@@ -21,6 +21,7 @@ from agra_jax.config.base import base_config
 MAY_CHANGE = (
     "train.num_steps",
     "train.stop_after",
+    "train.resume_step",
     "train.checkpoint_every",
     "train.log_every",
     "train.keep_last",

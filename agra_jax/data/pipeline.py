@@ -109,6 +109,11 @@ class Mixture:
     def instruction_ids(self) -> dict[str, int]:
         return {s: i for i, s in enumerate(self.vocab)}
 
+    @property
+    def skipped_episodes(self) -> int:
+        """Episodes left out by ``skip_bad_episodes`` (0 without it)."""
+        return sum(src.num_episodes - len(pos) for src, pos in zip(self.sources, self.positions, strict=True))
+
 
 def open_mixture(data_config, *, require_stats: bool = True) -> Mixture:
     """Open every source; check dims; load stats (``require_stats=False`` only for the stats command)."""

@@ -20,6 +20,8 @@ import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
 from agra_jax.compile_cache import FAST_COMPILE
+from agra_jax.config.errors import ConfigError
+from agra_jax.data.config import DataError
 from agra_jax.training import mesh as mesh_lib
 from agra_jax.training.checkpoints import Checkpointer, PreemptionFlag
 from agra_jax.training.metrics import MetricWriter, Progress, peak_memory_gb, peak_tflops_per_device, throughput
@@ -110,6 +112,20 @@ def _check_nonfinite(streak: jax.Array | None, step: int, max_nonfinite: int) ->
         )
 
 
+def _next_batch(data_iter, step: int, data) -> dict[str, np.ndarray]:
+    """The next local batch; an unreadable episode stops the run in one paragraph naming it and the fix."""
+    try:
+        return next(data_iter)
+    except DataError as err:
+        fix = (
+            "data.skip_bad_episodes=True's start-up check (data.check_videos) passed it: repair or remove the episode"
+            if data.get("skip_bad_episodes")
+            else "--config.data.skip_bad_episodes=True checks every episode when the run starts and trains without the "
+            "unreadable ones (counted as skipped_episodes in metrics.jsonl); or repair or remove the episode"
+        )
+        raise ConfigError(f"training stopped before step {step + 1}: {err}. {fix}.") from None
+
+
 def global_batch(local: dict[str, np.ndarray], sharding: NamedSharding) -> dict[str, jax.Array]:
     """Assemble the global batch from each process's local slice (leading axis = batch)."""
     return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v)) for k, v in local.items()}
@@ -144,9 +160,10 @@ def train(config, workdir: str, task) -> dict[str, Any]:
             keep_period=config.train.keep_period or None,
             async_save=config.train.async_checkpoint,
         )
-        start = checkpointer.latest_step()
+        state, start = checkpointer.restore_intact(
+            abstract_state, data_iterator=data_iter, resume_step=config.train.resume_step
+        )
         if start is not None:
-            state, _ = checkpointer.restore(start, abstract_state, data_iterator=data_iter)
             log.info("resumed from %s/checkpoints/%d", workdir, start)
         else:
             state = init(jax.random.PRNGKey(config.train.seed))
@@ -182,7 +199,7 @@ def train(config, workdir: str, task) -> dict[str, Any]:
             while step < config.train.num_steps:
                 if config.train.profile_start >= 0 and step == config.train.profile_start:
                     jax.profiler.start_trace(os.path.join(workdir, "profile"))
-                batch = global_batch(next(data_iter), batch_sharding)
+                batch = global_batch(_next_batch(data_iter, step, config.data), batch_sharding)
                 if step == start and jax.process_count() > 1:
                     # Compile first, then meet: the first collective (gloo on CPU) must not wait on a
                     # peer that is still compiling.
@@ -209,6 +226,7 @@ def train(config, workdir: str, task) -> dict[str, Any]:
                     scalars.update(throughput(dt, config.train.batch_size, flops, jax.device_count(), peak))
                     scalars["peak_memory_gb"] = peak_memory_gb()
                     scalars["nonfinite_total"] = float(state.nonfinite_total)
+                    scalars["skipped_episodes"] = task.stats.get("skipped_episodes", 0)
                     writer.write(step, scalars)
                     progress.update(step, f"loss {scalars['loss']:.4f}")
                     last = scalars

@@ -21,14 +21,24 @@ from agra_jax.training.fingerprints import changes
 log = logging.getLogger("agra_jax.train")
 
 
-def latest_checkpoint(workdir: str) -> str | None:
-    """``WORKDIR/checkpoints/<step>`` of the highest complete step (orbax renames a step directory into place
-    only once it is written, so a listed one is complete), or None."""
+def latest_checkpoint(workdir: str, step: int = 0) -> str | None:
+    """``WORKDIR/checkpoints/<step>`` of the highest complete step whose config reads (orbax renames a step
+    directory into place only once it is written, so a listed one is complete; an unreadable one is left to the
+    restore, which sets it aside), or of ``step`` when > 0 (``train.resume_step``); None when there is none."""
     root = os.path.join(workdir, "checkpoints")
     if not os.path.isdir(root):
         return None
     steps = [int(d) for d in os.listdir(root) if d.isdigit() and os.path.isdir(os.path.join(root, d, "config"))]
-    return os.path.join(root, str(max(steps))) if steps else None
+    for s in sorted(steps, reverse=True):
+        if step > 0 and s != step:
+            continue
+        try:
+            with open(os.path.join(root, str(s), "config", "metadata")) as fh:
+                json.load(fh)
+        except (OSError, ValueError):
+            continue
+        return os.path.join(root, str(s))
+    return None
 
 
 def resume_changes(config, step_dir: str, fingerprints: dict) -> list[str]:
@@ -51,7 +61,7 @@ def resume_changes(config, step_dir: str, fingerprints: dict) -> list[str]:
 def check_resume(config, workdir: str, fingerprints: dict) -> None:
     """Raise :class:`ConfigChangedError` when the workdir's latest checkpoint was written with another config or
     other input files (``train.allow_config_change=True``: log the changes and go on). No checkpoint: nothing."""
-    step_dir = latest_checkpoint(workdir)
+    step_dir = latest_checkpoint(workdir, config.train.resume_step)
     if step_dir is None:
         return
     lines = resume_changes(config, step_dir, fingerprints)

@@ -98,6 +98,7 @@ class WAMTask:
             "num_frames": self.data_config.num_frames,
             "latent_grid": list(self.latent_grid),
             "embodiments": embodiments,
+            "skipped_episodes": mix.skipped_episodes,  # data.skip_bad_episodes; in metrics.jsonl too
             "stats": load_stats(self.data_config.stats_path) if self.data_config.stats_path else {},
             # the VAE / target / text cache / stats files as found now (agra_jax.training.fingerprints)
             "fingerprints": run_fingerprints(self.config, self.workdir, target=self.uses_target_encoder),
