@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 from agra_jax import cli
 from agra_jax.toyworld.env import DEFAULT_HORIZON
@@ -48,9 +47,8 @@ def main(argv: list[str] | None = None) -> int:
             a.pix_fmt,
             a.overwrite,
         )
-    except WorldError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    except WorldError as err:  # an impossible scene request (split, sizes): bad input
+        cli.refuse(str(err))
     print(json.dumps(summary))
     return 0
 

@@ -157,8 +157,9 @@ def test_cli_writes_a_dataset_and_rejects_bad_input(tmp_path, capsys):
     assert summary["episodes"] == 1 and summary["split"] == "instance"
     assert (out / "data/chunk-000/episode_000000.parquet").exists()
     assert (out / f"videos/chunk-000/{VIDEO_KEY}/episode_000000.mp4").exists()
-    assert cli_main([f"--out={out}", "--episodes=1"]) == 2  # not empty, no --overwrite
-    assert "not empty" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as refused:  # not empty, no --overwrite: a refusal (agra_jax.cli)
+        cli_main([f"--out={out}", "--episodes=1"])
+    assert refused.value.code == 2 and "not empty" in capsys.readouterr().err
     with pytest.raises(WorldError, match="width"):
         write_dataset(tmp_path / "bad", 1, width=90)
     with pytest.raises(WorldError, match="split"):
