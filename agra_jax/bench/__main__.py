@@ -63,6 +63,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--buffers", type=int, default=8, help="memory: list this many largest buffers (0: none)")
     p.add_argument("--per-device-batch", type=int, default=None, help="memory: batch per device (default: config's)")
     p.add_argument("--topology", default=None, help="memory, infer: compile for this TPU topology (libtpu AOT)")
+    p.add_argument("--collectives", action="store_true", help="memory --topology: list the step's collectives")
     p.add_argument("--no-compile", action="store_true", help="memory: lower only")
     p.add_argument("--real-devices", action="store_true", help="memory: use the visible accelerators, no mock")
     p.add_argument("--batch-sizes", default="1,8", help="infer: batch sizes")
@@ -161,6 +162,7 @@ def main(argv: list[str] | None = None) -> int:
             compile=not args.no_compile,
             buffers=args.buffers,
             topology=args.topology,
+            collectives=args.collectives,
         )
         text = format_memory(result)
         result = {"rows": result}

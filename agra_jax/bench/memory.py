@@ -22,8 +22,10 @@ from typing import Any
 import jax
 
 from agra_jax.bench.budget import format_budget, memory_budget, tree_bytes
+from agra_jax.bench.collectives import collectives as collectives_of
+from agra_jax.bench.collectives import format_collectives, summarize, time_bounds
 from agra_jax.bench.hlo_buffers import compile_explained, format_buffers
-from agra_jax.bench.topology import hbm_gb, topology_devices
+from agra_jax.bench.topology import hbm_gb, ici_gb_s, peak_tflops, topology_devices
 from agra_jax.bench.train import StepSetup, memory_figures
 from agra_jax.config.errors import ConfigError
 from agra_jax.models.layers import attention_backend
@@ -71,6 +73,7 @@ def bench_memory(
     workdir: str | None = None,
     compile_options: dict | None = None,
     topology: str | None = None,
+    collectives: bool = False,
 ) -> list[dict[str, Any]]:
     """One row per video remat policy (default: the config's own) of the step ``agra_jax.train`` runs (the same
     :func:`~agra_jax.training.loop.jit_train_step`, abstract inputs, the state donated), compiled for the visible
@@ -80,7 +83,9 @@ def bench_memory(
     Row: ``{"topology", "chips", "n_devices", "mesh", "remat", "head_remat", "attention", "batch_size",
     "per_device_batch", "lower_s", "state_gb", "budget", "hbm_gb", ["compile_s", "argument_gb", "output_gb",
     "alias_gb", "temp_gb", "peak_gb", "fits", "buffers"]}`` (GB per device; ``buffers``: the
-    ``buffers`` largest of the compiled program's buffer assignment; ``hbm_gb``: the chip's memory, an H100's
+    ``buffers`` largest of the compiled program's buffer assignment; with ``collectives`` (a topology): every
+    collective of the compiled program per step and chip, by mesh axis, and the time bounds they imply
+    (:mod:`agra_jax.bench.collectives`); ``hbm_gb``: the chip's memory, an H100's
     80 GB without a topology; ``fits``: ``peak_gb <= hbm_gb``)."""
     rows = []
     config = copy.deepcopy(config)
@@ -132,8 +137,19 @@ def bench_memory(
                 row["compile_s"] = time.perf_counter() - t0
                 row.update(memory_figures(compiled))
                 row["fits"] = row["peak_gb"] <= hbm
+                if collectives and topology:
+                    row["collectives"] = collective_report(compiled, setup, topology)
             rows.append(row)
     return rows
+
+
+def collective_report(compiled, setup: StepSetup, topology: str) -> dict[str, Any]:
+    """The compiled step's collectives (:func:`agra_jax.bench.collectives.summarize`) and the lower bounds on a
+    step's communication and compute time with the chip's ICI bandwidth and bf16 peak."""
+    summary = summarize(collectives_of(compiled.as_text(), dict(setup.mesh.shape)))
+    flops = setup.task.flops_per_step(int(setup.config.train.batch_size)) / setup.mesh.devices.size
+    summary["bounds"] = time_bounds(summary, flops, peak_tflops(topology), ici_gb_s(topology))
+    return summary
 
 
 def _batch_shards(config, devices) -> int:
@@ -168,4 +184,10 @@ def format_memory(rows: list[dict]) -> str:
         out.append(format_budget(r["budget"], r.get("peak_gb")))
         if "buffers" in r:
             out += ["", format_buffers(r["buffers"])]
+        if "collectives" in r:
+            out += [
+                "",
+                "collectives per step per chip:",
+                format_collectives(r["collectives"], r["collectives"]["bounds"]),
+            ]
     return "\n".join(out)

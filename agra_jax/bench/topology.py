@@ -22,6 +22,9 @@ from agra_jax.config.errors import ConfigError
 HBM_GB = {"v4": 34.4, "v5e": 17.2, "v5litepod": 17.2, "v5p": 95.0, "v6e": 34.4}
 # bf16 dense peak per chip, TFLOP/s (the same pages).
 PEAK_TFLOPS = {"v4": 275.0, "v5e": 197.0, "v5litepod": 197.0, "v5p": 459.0, "v6e": 918.0}
+# Inter-chip interconnect bandwidth per chip, GB/s, all links together (the same pages: 2,400 / 1,600 / 4,800 /
+# 3,584 Gbps).
+ICI_GB_S = {"v4": 300.0, "v5e": 200.0, "v5litepod": 200.0, "v5p": 600.0, "v6e": 448.0}
 INSTALL_HINT = 'the TPU compiler (libtpu) is not installed: pip install -e ".[tpu-aot]" (jax[tpu] of your jax version)'
 
 
@@ -46,6 +49,10 @@ def slice_name(name: str) -> str:
     gen, shape = generation(name), name.split(":", 1)[1]
     chips = int(np.prod([int(x) for x in shape.split("x")]))
     return f"{gen}-{chips * (2 if gen in ('v4', 'v5p') else 1)}"
+
+
+def ici_gb_s(name: str) -> float:
+    return ICI_GB_S[generation(name)]
 
 
 def have_libtpu() -> bool:
