@@ -14,7 +14,8 @@ from tests.helpers import REPO
 
 TINY = "### Try the real path on your laptop"  # the section whose block runs verbatim, in order
 PORT = "8000"  # the README's port; a run swaps in a free one (CI runs tests side by side)
-STOP_JOBS = "trap 'rc=$?; kill $(jobs -p) 2>/dev/null || true; exit $rc' EXIT\n"  # a server left by a failure
+# before the README's lines: each traced command with its start time; a server left by a failure stopped
+PRELUDE = "PS4='+ [$(date +%T)] '\ntrap 'rc=$?; kill $(jobs -p) 2>/dev/null || true; exit $rc' EXIT\n"
 
 
 def text() -> str:
@@ -84,7 +85,7 @@ def run_tiny(lines: list[str], inputs: str, workdir: str, log: str, timeout: flo
     env = user_env(os.path.join(root, "home"))
     with open(log, "w") as fh:
         proc = subprocess.Popen(
-            ["bash", "-euxo", "pipefail", "-c", STOP_JOBS + script],
+            ["bash", "-euxo", "pipefail", "-c", PRELUDE + script],
             cwd=cwd,
             env=env,
             stdout=fh,

@@ -67,7 +67,9 @@ BOUNDED: dict[str, Bounded] = {
     "agra_jax.train demo.py": Bounded("toy", TOY_TRAIN, ("WORKDIR/checkpoints/2/params", "WORKDIR/eval")),
     "agra_jax.data.stats": Bounded("real", (), ("WORKDIR/stats.json",)),
     "agra_jax.data.embed_text real.py": Bounded("real", (), ("WORKDIR/text/embeddings.npy",)),
-    "agra_jax.train real.py": Bounded("real", (), ("WORKDIR/checkpoints/4/params", "WORKDIR/config.json")),
+    "agra_jax.train real.py": Bounded(
+        "real", ("--config.train.compilation_cache={cache}",), ("WORKDIR/checkpoints/4/params", "WORKDIR/config.json")
+    ),
     "agra_jax.toyworld": Bounded("", ("--episodes=2",), ("DIR/meta/info.json",)),
     "agra_jax.demo.fit_vae": Bounded("", ("--steps=2", "--episodes=2", "--batch=2"), ("DIR/config.json",)),
     "agra_jax.demo.pretrain_video": Bounded(
@@ -199,7 +201,7 @@ def test_tiny_real_path(tiny_path):
         assert os.path.exists(f"{work}/torch/{path}"), f"to-torch wrote no {path}"
     with open(tiny_path["log"]) as fh:
         log = fh.read()
-    client = re.search(r"^\+ python -c .*?\n(\[\[.*?\]\])\n", log, re.S | re.M)
+    client = re.search(r"^\+ (?:\[[\d:]+\] )?python -c .*?\n(\[\[.*?\]\])\n", log, re.S | re.M)
     assert client, f"the client printed no action chunk\n{cli.tail(tiny_path['log'])}"
     actions = np.array([[float(x) for x in row.split()] for row in re.findall(r"\[([^\[\]]+)\]", client[1])])
     horizon = config_file("real", "scale=tiny").data.action_horizon
