@@ -266,7 +266,7 @@ def main(argv: list[str] | None = None) -> None:
         paths = write_all(args.out, rlds=not args.no_rlds)
     except ModuleNotFoundError as err:
         extra = EXTRAS.get((err.name or "").split(".")[0], "torch")
-        raise SystemExit(f"python -m agra_jax.layouts needs {err.name}: pip install \"agra_jax[{extra}]\"") from None
+        raise SystemExit(f'python -m agra_jax.layouts needs {err.name}: pip install "agra_jax[{extra}]"') from None
     print(json.dumps(paths, indent=2))
 
 
