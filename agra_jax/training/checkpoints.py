@@ -257,14 +257,18 @@ class Checkpointer:
             ) from None
 
     # ------------------------------------------------------------------ restore
-    def restore(self, step: int, abstract_state: Any, *, data_iterator: Any = None) -> tuple[Any, dict]:
+    def restore(self, step: int | None, abstract_state: Any, *, data_iterator: Any = None) -> tuple[Any, dict]:
         """Restore ``state`` onto the shardings of ``abstract_state`` (restores the iterator in place), reading and
         verifying every item; raises :class:`CorruptCheckpointError` naming the item and file that fail."""
         import grain  # heavy: only when a data iterator is checkpointed
 
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise FileNotFoundError(f"no complete checkpoint in {self.directory}")
         step_dir = self.step_dir(step)
         recorded = self._read_checksums(step_dir)
-        params_like = abstract_state.ema_params if abstract_state.ema_params is not None else abstract_state.params
+        # the params item is saved from the EMA when there is one (a state without params: not read)
+        params_like = getattr(abstract_state, "ema_params", None) or getattr(abstract_state, "params", None)
         restored = {}
         for item, args in (
             ("config", ocp.args.JsonRestore()),
@@ -272,7 +276,7 @@ class Checkpointer:
             ("state", ocp.args.StandardRestore(abstract_state)),
             ("params", ocp.args.StandardRestore(params_like)),
         ):
-            if item == "stats" and not self._has_item(step, item):
+            if (item == "stats" and not self._has_item(step, item)) or (item == "params" and params_like is None):
                 continue
             with _read_fault(step_dir, item):
                 restored[item] = self.manager.restore(step, args=ocp.args.Composite(**{item: args}))[item]
