@@ -82,7 +82,7 @@ class InferBench:
     def compile_row(self, b: int, *, with_vae: bool, compile_options=None) -> dict:
         """``{"batch_size", "compile_s": {...}, "memory": {"model"[, "with_vae"]: memory figures}}`` of the programs
         compiled for ``self.device`` from abstract inputs (GB on that chip)."""
-        sharding = jax.sharding.SingleDeviceSharding(self.device)
+        sharding = jax.sharding.make_single_device_sharding(self.device)
         on_chip = lambda tree: jax.tree_util.tree_map(  # noqa: E731
             lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), tree
         )

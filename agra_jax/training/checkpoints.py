@@ -421,7 +421,7 @@ def restore_params(checkpoint_dir: str, abstract_params: Any | None = None) -> t
             tree = getattr(meta, "item_metadata", meta)
             tree = getattr(tree, "tree", tree)
             device = (jax.local_devices(backend="cpu") or jax.local_devices())[0]
-            sharding = jax.sharding.SingleDeviceSharding(device)
+            sharding = jax.sharding.make_single_device_sharding(device)
             abstract_params = jax.tree_util.tree_map(
                 lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=sharding), tree
             )
