@@ -52,6 +52,17 @@ def diffusers_timesteps(t: jax.Array, dim: int, shift: float = 1.0, max_period: 
     return jnp.concatenate([jnp.cos(angles), jnp.sin(angles)], axis=-1)
 
 
+# Logical axes of the head's activations: the batch stays split over the mesh's batch axes. Without these the
+# partitioner follows the FSDP-sharded per-embodiment kernels (``take`` over ``[E, in, out]``) and runs the whole
+# head on the global batch on every chip, reducing partial sums in full (issue 32).
+_TOKENS = ("activation_batch", "activation_length", "activation_embed")
+_HEADS = ("activation_batch", "activation_length", "activation_heads", None)
+
+
+def _per_sample(x: jax.Array, axes: tuple) -> jax.Array:
+    return nn.with_logical_constraint(x, axes[: x.ndim])
+
+
 class EmbodimentLinear(nn.Module):
     """GR00T ``CategorySpecificLinear``: ``x @ kernel[id] + bias[id]``, ``kernel [E, in, out]``.
 
@@ -78,9 +89,10 @@ class EmbodimentLinear(nn.Module):
             (self.num_embodiments, self.features),
         )
         dtype = jnp.dtype(self.dtype)
-        w = jnp.take(kernel, embodiment_id, axis=0).astype(dtype)
-        b = jnp.take(bias, embodiment_id, axis=0).astype(dtype)
-        return jnp.einsum("bni,bio->bno", x.astype(dtype), w) + b[:, None, :]
+        # each sample's kernel, gathered where the sample is (an FSDP all-gather of the rows its samples use)
+        w = _per_sample(jnp.take(kernel, embodiment_id, axis=0).astype(dtype), ("activation_batch", None, None))
+        b = _per_sample(jnp.take(bias, embodiment_id, axis=0).astype(dtype), ("activation_batch", None))
+        return _per_sample(jnp.einsum("bni,bio->bno", x.astype(dtype), w) + b[:, None, :], _TOKENS)
 
 
 class EmbodimentMLP(nn.Module):
@@ -182,6 +194,7 @@ class ActionBlock(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, k: jax.Array, v: jax.Array, temb: jax.Array) -> jax.Array:
         cfg, dtype = self.cfg, jnp.dtype(self.cfg.dtype)
+        x = _per_sample(x, _TOKENS)
         h = _AdaLN(cfg.norm_eps, name="norm1")(x, temb).astype(dtype)
         x = x + _SelfAttention(cfg, name="attn1")(h)
         h = _AdaLN(cfg.norm_eps, name="norm2")(x, temb).astype(dtype)
@@ -212,7 +225,8 @@ class _CrossKV(nn.Module):
         d = cfg.hidden_size
         k = dense(d, "to_k", ("embed", "heads"), dtype=dtype, use_bias=True)(guidance.astype(dtype))
         v = dense(d, "to_v", ("embed", "heads"), dtype=dtype, use_bias=True)(guidance.astype(dtype))
-        return carry, (_heads(k, cfg.num_heads, cfg.head_dim), _heads(v, cfg.num_heads, cfg.head_dim))
+        k, v = (_per_sample(_heads(t, cfg.num_heads, cfg.head_dim), _HEADS) for t in (k, v))
+        return carry, (k, v)
 
 
 def _scan(module, cfg: ActionDiTConfig, in_axes):
@@ -273,8 +287,10 @@ class ActionDiT(nn.Module):
             )
         if k > cfg.max_seq_len:
             raise ValueError(f"action horizon {k} exceeds ActionDiTConfig.max_seq_len={cfg.max_seq_len}")
+        state, noisy_actions = _per_sample(state, _TOKENS[::2]), _per_sample(noisy_actions, _TOKENS)
+        tau = _per_sample(jnp.broadcast_to(tau, (b,)), _TOKENS)
         bucket = tau_bucket(tau, cfg.num_buckets)
-        eid = jnp.asarray(embodiment_id, jnp.int32)
+        eid = _per_sample(jnp.broadcast_to(jnp.asarray(embodiment_id, jnp.int32), (b,)), _TOKENS)
         state_tok = self.state_encoder(state[:, None, :].astype(F32), eid)
         action_tok = self.action_encoder(noisy_actions.astype(F32), bucket, eid)
         action_tok = action_tok + self.position_embedding[:k].astype(action_tok.dtype)
@@ -284,8 +300,8 @@ class ActionDiT(nn.Module):
         x = jnp.concatenate([*(p.astype(dtype) for p in parts), action_tok.astype(dtype)], axis=1)
 
         temb = diffusers_timesteps(bucket, cfg.timestep_channels)
-        temb = self.timestep_linear_2(nn.silu(self.timestep_linear_1(temb)))
-        x, _ = self.blocks(x, kv, temb)
+        temb = _per_sample(self.timestep_linear_2(nn.silu(self.timestep_linear_1(temb))), ("activation_batch", None))
+        x, _ = self.blocks(_per_sample(x, _TOKENS), kv, temb)
 
         shift, scale = jnp.split(self.proj_out_1(nn.silu(temb)), 2, axis=-1)
         y = layer_norm(x, cfg.out_norm_eps) * (1.0 + scale[:, None, :]) + shift[:, None, :]

@@ -1,14 +1,15 @@
 """``bench memory --topology``: the train step compiled by libtpu for a TPU slice from this CPU host.
 
-The tiny real recipe compiles for ``v5p:2x2x1`` through the README's command (JSON rows, fits the chip); a mesh
-that does not fill the chips is refused in one line; the compiled step is the training loop's own step function.
+The tiny real recipe compiles for ``v5p:2x2x1`` through the README's command in
+``tests/e2e/test_readme_commands.py::test_fit_command`` (JSON rows, fits the chip); here: a mesh that does not
+fill the chips is refused in one line, libtpu's absence is one line, and the compiled step is the training
+loop's own step function.
 Without libtpu these skip with the reason, unless ``AGRA_REQUIRE_LIBTPU=1`` (set by ``.ci/run`` on the lane whose
 JAX matches libtpu), which turns the skip into a failure.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -17,11 +18,6 @@ import pytest
 
 from agra_jax.bench.topology import INSTALL_HINT, have_libtpu, slice_name
 from tests.helpers import REPO
-
-ROW_KEYS = {
-    "topology", "chips", "mesh", "remat", "head_remat", "attention", "per_device_batch", "argument_gb",
-    "output_gb", "temp_gb", "peak_gb", "hbm_gb", "fits", "compile_s", "buffers",
-}  # fmt: skip
 
 
 def _need_libtpu():
@@ -46,29 +42,6 @@ def test_slice_names():
     ]
 
 
-@pytest.mark.slow  # the whole tiny real step through the TPU compiler (~3 min on 2 cores)
-def test_tiny_real_step_compiles_for_v5p_and_fits(tmp_path):
-    _need_libtpu()
-    out = tmp_path / "rows.json"
-    proc = _bench(
-        "--config=configs/real.py:scale=tiny",
-        "--topology=v5p:2x2x1",
-        "--config.train.batch_size=4",
-        f"--json={out}",
-    )
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert "Traceback" not in proc.stderr and "libtpu_init_utils" not in proc.stderr  # libtpu's start is quiet
-    (row,) = json.loads(out.read_text())["rows"]
-    assert ROW_KEYS <= set(row), ROW_KEYS - set(row)
-    assert row["topology"] == "v5p:2x2x1" and row["chips"] == 4 and row["hbm_gb"] == 95.0
-    assert row["mesh"] == {"data": 1, "fsdp": 4, "tensor": 1, "context": 1}  # the tiny recipe's fsdp=-1
-    assert row["per_device_batch"] == 1 and row["remat"] == "save_attn"  # the config's own batch and policy
-    assert 0 < row["peak_gb"] <= row["hbm_gb"] and row["fits"] is True
-    assert row["peak_gb"] == pytest.approx(row["argument_gb"] + row["output_gb"] - row["alias_gb"] + row["temp_gb"])
-    assert row["buffers"]["top"] and "train_step" in row["buffers"]["top"][0]["op_name"]  # the TPU's assignment
-    assert "v5p:2x2x1 (4 chips)" in proc.stdout
-
-
 def test_a_mesh_that_does_not_fill_the_chips_is_refused():
     _need_libtpu()
     proc = _bench("--config=configs/real.py:scale=tiny", "--topology=v5p:2x2x1", "--config.mesh.fsdp=3", timeout=300)
@@ -86,7 +59,7 @@ def test_without_libtpu_the_command_says_how_to_get_it(monkeypatch, capsys):
     monkeypatch.setattr(bench_main, "have_libtpu", lambda: False)
     assert bench_main.main(["memory", "--topology=v5p:2x2x1"]) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and '.[tpu-aot]' in err and "--topology=v5p:2x2x1" in err
+    assert len(err.splitlines()) == 1 and ".[tpu-aot]" in err and "--topology=v5p:2x2x1" in err
 
 
 def test_the_compiled_step_is_the_training_loops_step(monkeypatch, tmp_path):
@@ -112,3 +85,70 @@ def test_the_compiled_step_is_the_training_loops_step(monkeypatch, tmp_path):
     assert len(made) == 1 and made[0].__func__ is type(setup.task).loss_fn
     assert setup.jitted.__wrapped__.__qualname__ == "make_train_step.<locals>.train_step"
     assert type(setup.task).loss_fn is WAMTask.loss_fn  # the synthetic task changes the data, not the loss
+
+
+def test_action_dit_activations_stay_per_chip_on_a_4_chip_slice():
+    """The tiny real recipe's action DiT (loss and gradient, the real sharding rules, fsdp over the 4 chips of
+    ``v5p:2x2x1``), compiled by libtpu: no activation of the head spans the global batch; each chip computes its
+    own samples (before the fix every op of the head ran on the global batch, issue 32 item 4)."""
+    import re
+
+    import flax.linen as nn
+    import jax
+    import jax.numpy as jnp
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    from agra_jax.bench.topology import topology_devices
+    from agra_jax.config.loader import load_config
+    from agra_jax.config.typed import wam_config_from
+    from agra_jax.models.action_dit import ActionDiT
+    from agra_jax.training.loop import _rules
+    from agra_jax.training.mesh import fit_to_shapes, logical_shardings, make_mesh, unbox
+
+    _need_libtpu()
+    config = load_config("configs/real.py:scale=tiny", [])
+    cfg = wam_config_from(config).action
+    mesh, rules = make_mesh((1, -1, 1, 1), devices=topology_devices("v5p:2x2x1")), _rules(config)
+    b, nv, k = 12, 40, cfg.action_horizon  # 3 samples per chip; 12 appears in no width of the tiny head
+    dit = ActionDiT(cfg)
+    abstract = {
+        "guidance": jax.ShapeDtypeStruct((cfg.num_blocks, b, nv, cfg.cross_attention_dim), jnp.float32),
+        "state": jax.ShapeDtypeStruct((b, cfg.max_state_dim), jnp.float32),
+        "actions": jax.ShapeDtypeStruct((b, k, cfg.max_action_dim), jnp.float32),
+        "tau": jax.ShapeDtypeStruct((b,), jnp.float32),
+        "embodiment_id": jax.ShapeDtypeStruct((b,), jnp.int32),
+    }
+    batch_axes = ("data", "fsdp")
+    specs = {
+        "guidance": PartitionSpec(None, batch_axes),
+        **{key: PartitionSpec(batch_axes) for key in ("state", "actions", "tau", "embodiment_id")},
+    }
+    with jax.set_mesh(mesh), nn.logical_axis_rules(rules):
+        boxed = jax.eval_shape(lambda *x: dit.init(jax.random.PRNGKey(0), *x), *abstract.values())
+        params_sh = fit_to_shapes(unbox(boxed), logical_shardings(boxed, mesh, rules))  # as the train state
+        params = jax.tree_util.tree_map(
+            lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), unbox(boxed), params_sh
+        )
+        inputs = {key: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=NamedSharding(mesh, specs[key]))
+                  for key, v in abstract.items()}  # fmt: skip
+
+        def loss(p, x):
+            return jnp.mean(dit.apply(p, *(x[key] for key in abstract)) ** 2)  # jax sorts a dict's keys
+
+        text = jax.jit(jax.grad(loss)).lower(params, inputs).compile().as_text()
+    shapes = [
+        [int(d) for d in s.split(",")]
+        for s in re.findall(r'= \(?[a-z0-9]+\[([\d,]+)\][^\n]*op_name="[^"]*ActionDiT(?![^"]*_take)', text)
+    ]
+    assert shapes, "no instruction of the action DiT found in the compiled program"
+    # (each sample's per-embodiment kernel, ``take``, is gathered from the FSDP shards: weights, not activations)
+    tokens = (k, k + 1 + cfg.num_future_tokens)  # the action tokens; with the state and future tokens
+
+    def token_activations(rows: int) -> list:  # [rows, T, ...] or the flattened [rows * T, ...]
+        return [
+            s
+            for s in shapes
+            if (len(s) >= 3 and s[:2] in ([rows, t] for t in tokens)) or s[0] in (rows * t for t in tokens)
+        ]
+
+    assert token_activations(b // 4) and not token_activations(b), token_activations(b)[:10]

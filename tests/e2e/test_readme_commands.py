@@ -98,7 +98,8 @@ BOUNDED: dict[str, Bounded] = {
     "agra_jax.analyze text-attention": Bounded("toy", ("--samples=1",), ("DIR/text-attention.json",)),
     "agra_jax.serve": Bounded("real"),  # started, asked for actions, stopped (test_serve_command)
     "agra_jax.bench train": Bounded("", ("--warmup=1", "--iters=1", "--batch-size=2"), timeout=1200),
-    "agra_jax.bench memory real.py": Bounded("", ()),
+    # the tiny recipe on a 4-chip slice at batch 4 (1 per chip), asserted by test_fit_command
+    "agra_jax.bench memory real.py": Bounded("", ("--topology=v5p:2x2x1", "--config.train.batch_size=4")),
     "agra_jax.bench infer": Bounded("", ("--batch-sizes=1", "--warmup=1", "--iters=1")),
     "agra_jax.bench data real.py": Bounded("real", (ROBOT_SOURCES, "--config.data.stats_path={stats}", "--iters=2")),
     "agra_jax.bench vae demo.py": Bounded("", ("--iters=1",)),
@@ -227,7 +228,8 @@ def test_producers(key, request):
     request.getfixturevalue("toy_workdir" if key == TOY_PRODUCER else "real_workdir")
 
 
-CONSUMERS = sorted(k for k in BOUNDED if k not in (TOY_PRODUCER, *REAL_PRODUCERS, "agra_jax.serve"))
+FIT = "agra_jax.bench memory real.py"
+CONSUMERS = sorted(k for k in BOUNDED if k not in (TOY_PRODUCER, *REAL_PRODUCERS, "agra_jax.serve", FIT))
 
 
 @pytest.mark.parametrize("key", CONSUMERS)
@@ -236,6 +238,36 @@ def test_readme_command_runs(key, places, request, tmp_path):
     if context:
         request.getfixturevalue(f"{context}_workdir")
     run_key(key, places, str(tmp_path / "out"))
+
+
+FIT_ROW_KEYS = {
+    "topology", "chips", "mesh", "remat", "head_remat", "attention", "per_device_batch", "argument_gb",
+    "output_gb", "temp_gb", "peak_gb", "hbm_gb", "fits", "compile_s", "buffers",
+}  # fmt: skip
+
+
+@pytest.mark.slow  # the tiny real step through the TPU compiler (~2-4 min on 2 cores)
+def test_fit_command(tmp_path):
+    """The README's "does the run fit" line, on the tiny recipe for a 4-chip v5p slice: libtpu compiles the train
+    step from this CPU host and the JSON rows say what it needs per chip (issue 32 items 1 and 6)."""
+    from agra_jax.bench.topology import INSTALL_HINT, have_libtpu
+
+    if not have_libtpu():
+        if os.environ.get("AGRA_REQUIRE_LIBTPU") == "1":
+            pytest.fail(f"AGRA_REQUIRE_LIBTPU=1 but {INSTALL_HINT}")
+        pytest.skip(INSTALL_HINT)
+    out = tmp_path / "rows.json"
+    log = cli.run([*bounded_argv(FIT, {}, {}), f"--json={out}"], str(tmp_path / "fit.log"), timeout=1200)
+    assert "Traceback" not in log and "libtpu_init_utils" not in log  # libtpu starts quietly
+    (row,) = json.loads(out.read_text())["rows"]
+    assert FIT_ROW_KEYS <= set(row), FIT_ROW_KEYS - set(row)
+    assert row["topology"] == "v5p:2x2x1" and row["chips"] == 4 and row["hbm_gb"] == 95.0
+    assert row["mesh"] == {"data": 1, "fsdp": 4, "tensor": 1, "context": 1}  # the tiny recipe's fsdp=-1
+    assert row["per_device_batch"] == 1 and row["remat"] == "save_attn"  # the config's own batch and policy
+    assert 0 < row["peak_gb"] <= row["hbm_gb"] and row["fits"] is True
+    assert row["peak_gb"] == pytest.approx(row["argument_gb"] + row["output_gb"] - row["alias_gb"] + row["temp_gb"])
+    assert row["buffers"]["top"] and "train_step" in row["buffers"]["top"][0]["op_name"]  # the TPU's assignment
+    assert "v5p:2x2x1 (4 chips)" in log
 
 
 def test_serve_command(places, real_workdir):
