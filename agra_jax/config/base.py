@@ -32,6 +32,10 @@ DEFAULT_RULES: tuple[tuple[str, str | tuple[str, ...] | None], ...] = (
     ("mlp", "tensor"),
     ("modulation", "tensor"),
     ("adaln", None),
+    # the input dims of the text cross-attention K/V and of the adaLN modulation (1.08 GB per chip of the real
+    # model's parameters when replicated): split over fsdp, as the other matrices' model dimension
+    ("text_kv", "fsdp"),
+    ("adaln_in", "fsdp"),
     ("text_in", "fsdp"),
     ("text_embed", None),
     ("patch_in", None),

@@ -61,7 +61,7 @@ class AdaLNModulation(nn.Module):
     def __call__(self, t_emb: jax.Array, adaln_lora: jax.Array) -> list[jax.Array]:
         d = self.cfg.hidden_size
         h = dense(self.cfg.adaln_lora_dim, "linear_1", ("embed", "adaln"))(nn.silu(t_emb.astype(F32)))
-        h = dense(self.chunks * d, "linear_2", ("adaln", "modulation"))(h)
+        h = dense(self.chunks * d, "linear_2", ("adaln_in", "modulation"))(h)
         h = h + adaln_lora[..., : self.chunks * d].astype(F32)
         return jnp.split(h, self.chunks, axis=-1)
 
@@ -131,7 +131,7 @@ class CosmosBlock(nn.Module):
         x = x + _gated(Attention(cfg, name="attn1")(h, rope=(rope_cos, rope_sin)), gate, frames)
         shift, scale, gate = AdaLNModulation(cfg, 3, name="norm2")(t_emb, adaln_lora)
         h = _modulate(x, shift, scale, frames, cfg.norm_eps).astype(dtype)
-        x = x + _gated(Attention(cfg, kv_axis="text_embed", name="attn2")(h, context=context), gate, frames)
+        x = x + _gated(Attention(cfg, kv_axis="text_kv", name="attn2")(h, context=context), gate, frames)
         shift, scale, gate = AdaLNModulation(cfg, 3, name="norm3")(t_emb, adaln_lora)
         h = _modulate(x, shift, scale, frames, cfg.norm_eps).astype(dtype)
         x = x + _gated(FeedForward(cfg, name="ff")(h), gate, frames)
