@@ -41,7 +41,18 @@ def prepare_toyworld_data(config, workdir: str) -> None:
     if jax.process_index() == 0 and not os.path.exists(done_marker):
         t0 = time.time()
         log.info("writing %d toy-world expert episodes to %s", t.episodes, root)
-        write_dataset(root, t.episodes, split=t.train_split, seed=t.data_seed, height=h, width=w, overwrite=True)
+        progress = Progress(t.episodes, enabled=True, unit="episodes")
+        write_dataset(
+            root,
+            t.episodes,
+            split=t.train_split,
+            seed=t.data_seed,
+            height=h,
+            width=w,
+            overwrite=True,
+            on_episode=lambda n: progress.update(n, "generating the dataset"),
+        )
+        progress.close()
         log.info("wrote %d toy-world episodes to %s in %.1fs", t.episodes, root, time.time() - t0)
     stats_path = config.data.stats_path.replace("{workdir}", workdir)
     if jax.process_index() == 0 and not os.path.exists(stats_path):

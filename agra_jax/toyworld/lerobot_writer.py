@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import shutil
 import time
+from collections.abc import Callable
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
@@ -203,8 +204,10 @@ def write_dataset(
     crf: int = 0,
     pix_fmt: str = "yuv444p",
     overwrite: bool = False,
+    on_episode: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
-    """Generate ``episodes`` successful expert demonstrations of ``split`` into ``out``; returns a summary."""
+    """Generate ``episodes`` successful expert demonstrations of ``split`` into ``out``; returns a summary.
+    ``on_episode(n)`` is called after each written episode with the number written so far (progress lines)."""
     root = Path(out)
     if episodes < 1:
         raise WorldError(f"episodes: need >= 1, got {episodes}")
@@ -256,6 +259,8 @@ def write_dataset(
             "task_index": _vector_stats(np.full(n, task)),
         }
         ep_rows.append({"episode_index": ep, "tasks": [scene.instruction], "length": n})
+        if on_episode is not None:
+            on_episode(len(ep_rows))
         stat_rows.append({"episode_index": ep, "stats": stats})
         scene_rows.append({"episode_index": ep, "episode_seed": ep_seed, "length": n, "scene": scene.to_dict()})
         lengths.append(n - 1)

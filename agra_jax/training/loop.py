@@ -206,7 +206,12 @@ def train(config, workdir: str, task) -> dict[str, Any]:
                     jit_step = jit_step.lower(state, frozen, batch).compile()
                     barrier("train step compiled")
                 stall.beat(f"train step {step + 1} (its collectives wait for every process)")
+                if step == start:
+                    log.info("compiling the train step (the first step waits for it; cached for the next run)")
+                    t_first = time.perf_counter()
                 state, metrics = jit_step(state, frozen, batch)
+                if step == start:
+                    log.info("train step compiled and dispatched in %.1f s", time.perf_counter() - t_first)
                 step += 1
                 # Every step, one step late: reading the previous step's streak does not stall dispatch.
                 _check_nonfinite(pending_streak, step - 1, config.train.max_nonfinite)
