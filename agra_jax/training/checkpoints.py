@@ -39,6 +39,7 @@ from typing import Any
 
 import jax
 import orbax.checkpoint as ocp
+from etils import epath
 from orbax.checkpoint import type_handlers
 from orbax.checkpoint._src.serialization.type_handler_registry import GLOBAL_TYPE_HANDLER_REGISTRY
 
@@ -413,11 +414,14 @@ def restore_params(checkpoint_dir: str, abstract_params: Any | None = None) -> t
     this_process = ocp.options.MultiprocessingOptions(
         primary_host=jax.process_index(), active_processes={jax.process_index()}
     )
-    checkpointer = ocp.StandardCheckpointer(multiprocessing_options=this_process)
+    # The item's handler, not a StandardCheckpointer: that one looks for a step-level _CHECKPOINT_METADATA inside
+    # the item directory (the manager writes it one level up) and logs a warning for every read.
+    handler = ocp.StandardCheckpointHandler(multiprocessing_options=this_process)
+    item_dir = epath.Path(checkpoint_dir) / "params"
     recorded = Checkpointer._read_checksums(checkpoint_dir)
     with _read_fault(checkpoint_dir, "params"):
         if abstract_params is None:
-            meta = checkpointer.metadata(os.path.join(checkpoint_dir, "params"))
+            meta = handler.metadata(item_dir)
             tree = getattr(meta, "item_metadata", meta)
             tree = getattr(tree, "tree", tree)
             device = (jax.local_devices(backend="cpu") or jax.local_devices())[0]
@@ -425,7 +429,7 @@ def restore_params(checkpoint_dir: str, abstract_params: Any | None = None) -> t
             abstract_params = jax.tree_util.tree_map(
                 lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=sharding), tree
             )
-        params = checkpointer.restore(os.path.join(checkpoint_dir, "params"), abstract_params)
+        params = handler.restore(item_dir, args=ocp.args.StandardRestore(abstract_params))
         Checkpointer._verify(params, recorded, checkpoint_dir, "params")
     with _read_fault(checkpoint_dir, "config"), open(os.path.join(checkpoint_dir, "config", "metadata")) as fh:
         config = json.load(fh)
