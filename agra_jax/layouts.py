@@ -20,6 +20,8 @@ import os
 
 import numpy as np
 
+from agra_jax import cli
+from agra_jax.config.errors import ConfigError
 from agra_jax.data.synthetic import TASKS, write_lerobot
 
 EXTRAS = {"tensorflow": "rlds", "tensorflow_datasets": "rlds", "importlib_resources": "rlds"}  # else "torch"
@@ -266,9 +268,9 @@ def main(argv: list[str] | None = None) -> None:
         paths = write_all(args.out, rlds=not args.no_rlds)
     except ModuleNotFoundError as err:
         extra = EXTRAS.get((err.name or "").split(".")[0], "torch")
-        raise SystemExit(f'python -m agra_jax.layouts needs {err.name}: pip install "agra_jax[{extra}]"') from None
+        raise ConfigError(f'python -m agra_jax.layouts needs {err.name}: pip install "agra_jax[{extra}]"') from None
     print(json.dumps(paths, indent=2))
 
 
 if __name__ == "__main__":
-    main()
+    cli.main(main)
