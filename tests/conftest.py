@@ -3,6 +3,7 @@
 import fcntl
 import itertools
 import os
+import sys
 
 import jaxlib
 
@@ -20,6 +21,9 @@ os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count=8 {F
 os.environ.setdefault("AGRA_TEST_XLA_FLAGS", FLAGS)
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
+# The scripts and README blocks the tests run (`python ...`, launch/*.sh) take this interpreter's environment, as
+# in an activated venv, when pytest is started as `VENV/bin/python -m pytest` (the other Python's stack otherwise).
+os.environ["PATH"] = os.pathsep.join([os.path.dirname(sys.executable), os.environ.get("PATH", "")])
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
