@@ -1,4 +1,4 @@
-"""The README's two commands and CI agree: CI runs exactly the README's test command in both lanes, fails on
+"""The README's two commands and CI agree: CI runs exactly the README's test command in its lane, fails on
 pytest's exit code 5, and the README's demo command names a config that exists."""
 
 from __future__ import annotations
@@ -26,9 +26,9 @@ def test_ci_runs_the_readme_test_command():
     ci = _read(".ci", "run")
     assert re.search(rf"^\s*{re.escape(test_cmd)}$", ci, re.M), f".ci/run does not run {test_cmd!r}"
     assert re.search(r'"\$status" -eq 5', ci) and "exit 1" in ci, ".ci/run must fail on pytest exit code 5"
-    # two lanes, each installing the test extra: Python 3.11 (with libtpu) and Python 3.12 (with lerobot)
-    assert 'lane py311 "$PYTHON311" -- -e ".[test,tpu-aot]"' in ci and 'lane py312 "$PYTHON312" -- -e ".[test]"' in ci
-    assert "for name in py311 py312; do" in ci
+    # the Python 3.11 lane installs the test extra with libtpu
+    assert 'lane py311 "$PYTHON311" -- -e ".[test,tpu-aot]"' in ci
+    assert "for name in py311; do" in ci
 
 
 def test_readme_starts_with_install_and_demo():
