@@ -67,11 +67,25 @@ def topology_devices(name: str) -> list:
         raise ConfigError(INSTALL_HINT)
     # libtpu looks for the TPU VM's metadata at start (none on this host: it prints a page of errors unless told
     # the slice and the worker), and takes a lock that a second compile-only process (a parallel test worker,
-    # two benchmarks) would otherwise fail on.
-    os.environ.setdefault("TPU_SKIP_MDS_QUERY", "1")
-    os.environ.setdefault("TPU_ACCELERATOR_TYPE", slice_name(name))
-    os.environ.setdefault("TPU_WORKER_HOSTNAMES", "localhost")
-    os.environ.setdefault("ALLOW_MULTIPLE_LIBTPU_LOAD", "1")
+    # two benchmarks) would otherwise fail on. Set only while libtpu starts: TPU_WORKER_HOSTNAMES left in the
+    # environment would make this process's children (a training run) think they are on a TPU pod.
+    quiet = {
+        "TPU_SKIP_MDS_QUERY": "1",
+        "TPU_ACCELERATOR_TYPE": slice_name(name),
+        "TPU_WORKER_HOSTNAMES": "localhost",
+        "ALLOW_MULTIPLE_LIBTPU_LOAD": "1",
+    }
+    saved = {key: os.environ.get(key) for key in quiet}
+    os.environ.update({key: value for key, value in quiet.items() if saved[key] is None})
+    try:
+        return _devices(name)
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+
+
+def _devices(name: str) -> list:
     from jax.experimental import topologies  # imports libtpu: only on this path
 
     try:

@@ -152,3 +152,14 @@ def test_action_dit_activations_stay_per_chip_on_a_4_chip_slice():
         ]
 
     assert token_activations(b // 4) and not token_activations(b), token_activations(b)[:10]
+
+
+def test_libtpu_settings_do_not_leak_into_child_processes():
+    """The variables that quiet libtpu's start are gone afterwards: a training run started from this process
+    must not see ``TPU_WORKER_HOSTNAMES`` and take itself for a TPU pod (``multihost.initialize``)."""
+    from agra_jax.bench.topology import topology_devices
+
+    _need_libtpu()
+    before = {k: os.environ.get(k) for k in ("TPU_WORKER_HOSTNAMES", "TPU_ACCELERATOR_TYPE", "TPU_SKIP_MDS_QUERY")}
+    assert len(topology_devices("v5p:2x2x1")) == 4
+    assert {k: os.environ.get(k) for k in before} == before
