@@ -11,6 +11,7 @@ import sys
 
 import pytest
 
+from agra_jax.config.errors import ConfigError
 from agra_jax.convert.__main__ import main
 from agra_jax.convert.keymaps import KeyMapError
 
@@ -71,9 +72,10 @@ def test_bad_arguments(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["to-torch", f"--checkpoint={tmp_path}", f"--out={tmp_path}", "--dtype=float16"])
     assert "invalid choice: 'float16'" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
+    with pytest.raises(ConfigError, match="--set 'oops': expected FIELD=VALUE"):  # the CLI wrapper: exit 2
         main(["to-jax", "--kind=cosmos", f"--src={tmp_path}", f"--out={tmp_path}", "--set", "oops"])
-    with pytest.raises(FileNotFoundError, match="weights not found"):
+    with pytest.raises(SystemExit) as exit_info:  # a refusal naming the flag (argparse: exit 2)
         main(["to-jax", "--kind=cosmos", f"--src={tmp_path / 'nothing'}", f"--out={tmp_path / 'o'}"])
+    assert exit_info.value.code == 2 and f"--src={tmp_path / 'nothing'}: no such file" in capsys.readouterr().err
     with pytest.raises(FileNotFoundError, match="not a converted-weights directory"):
         main(["to-torch", f"--src={tmp_path}", f"--out={tmp_path / 'o'}"])

@@ -4,6 +4,7 @@ checkpoint; ``train.resume_step``; no intact checkpoint left; the policy-side re
 from __future__ import annotations
 
 import glob
+import json
 import os
 import re
 import subprocess
@@ -23,9 +24,22 @@ def _zero_data(step_dir: str, item: str, offset: int) -> str:
     return path
 
 
-# (item, how): zeroed 4 KB mid-file decompresses cleanly (only the checksum sees it); at offset 0 zstd fails
+def _flip_recorded_crc(step_dir: str, item: str) -> str:
+    """One bit of one array's recorded CRC32: the data decompresses cleanly and only the checksum sees that the
+    bytes read are not the bytes written (zeroing data bytes lands on a zstd frame header in some layouts)."""
+    path = os.path.join(step_dir, "checksums", "process_0.json")
+    with open(path) as fh:
+        record = json.load(fh)
+    entries = next(iter(record["items"][item].values()))
+    entries[0][1] ^= 1
+    with open(path, "w") as fh:
+        json.dump(record, fh)
+    return path
+
+
+# (item, how): a recorded checksum that does not match clean data; at offset 0 zstd fails
 CORRUPTIONS = {
-    "state-checksum": ("state", lambda d: _zero_data(d, "state", 4096), "CRC32"),
+    "state-checksum": ("state", lambda d: _flip_recorded_crc(d, "state"), "CRC32"),
     "state-zstd": ("state", lambda d: _zero_data(d, "state", 0), "ZSTD"),
     "params": ("params", lambda d: _zero_data(d, "params", 4096), "CRC32|ZSTD"),
     "data": ("data", lambda d: zero_bytes(os.path.join(d, "data", "process_0-of-1.json"), 0, 3), "data"),
