@@ -28,22 +28,21 @@ from agra_jax.bench.hlo_buffers import compile_explained, format_buffers
 from agra_jax.bench.topology import hbm_gb, ici_gb_s, peak_tflops, topology_devices
 from agra_jax.bench.train import StepSetup, memory_figures
 from agra_jax.config.errors import ConfigError
-from agra_jax.models.layers import attention_backend
+from agra_jax.models.layers import resolve_auto
 from agra_jax.training.mesh import mesh_shape
 
 H100_GB = 80.0
 
 
 def attention_kind(config) -> str:
-    """What ``model.attention_impl`` resolves to for the mesh being compiled for (``layers.attention_backend``)."""
+    """What ``model.attention_impl`` resolves to for the mesh being compiled for (``layers.resolve_auto``)."""
     impl = config.model.attention_impl
     if impl == "auto":
-        half = config.model.video_dtype in ("bfloat16", "float16")
-        return {"gpu": "cudnn" if half else "xla", "tpu": "splash"}.get(attention_backend(), "xla")
+        return resolve_auto(config.model.video_dtype in ("bfloat16", "float16"))
     return impl
 
 
-def topology_mesh_devices(config, name: str) -> list:
+def topology_mesh_devices(config, name: str, *, check_batch: bool = True) -> list:
     """The devices of TPU topology ``name``, checked against the config's mesh and batch: the mesh's ``-1`` axis
     takes the chips the others leave, a mesh that does not fill the chips exactly, or a batch it does not divide,
     is refused in one line naming both (:class:`ConfigError`)."""
@@ -55,7 +54,7 @@ def topology_mesh_devices(config, name: str) -> list:
     except ValueError as err:
         raise ConfigError(f"{axes} = {sizes} does not fit the {len(devices)} chips of {name} ({err})") from None
     batch_shards = shape[0] * shape[1]
-    if config.train.batch_size % batch_shards:
+    if check_batch and config.train.batch_size % batch_shards:
         raise ConfigError(
             f"train.batch_size={config.train.batch_size} is not divisible by mesh.data x mesh.fsdp = {batch_shards} "
             f"(mesh {shape} on the {len(devices)} chips of {name})"
@@ -90,7 +89,8 @@ def bench_memory(
     rows = []
     config = copy.deepcopy(config)
     remat = tuple(remat) if remat else (config.model.video_remat,)
-    devices = topology_mesh_devices(config, topology) if topology else None
+    # with per_device_batch the global batch is derived from the mesh, so only the mesh is checked
+    devices = topology_mesh_devices(config, topology, check_batch=not per_device_batch) if topology else None
     hbm = hbm_gb(topology) if topology else H100_GB
     with tempfile.TemporaryDirectory() as tmp:
         workdir = workdir or tmp

@@ -124,6 +124,11 @@ def attention_backend() -> str:
 ATTENTION_IMPLS = ("xla", "cudnn", "splash", "auto")
 
 
+def resolve_auto(half: bool, backend: str | None = None) -> str:
+    """What ``"auto"`` runs: cuDNN on GPU with half-precision inputs, splash on TPU, XLA otherwise."""
+    return {"gpu": "cudnn" if half else "xla", "tpu": "splash"}.get(backend or attention_backend(), "xla")
+
+
 def attention(
     q: jax.Array, k: jax.Array, v: jax.Array, *, implementation: str = "xla", mask: jax.Array | None = None
 ) -> jax.Array:
@@ -139,8 +144,7 @@ def attention(
     backend = attention_backend()
     if implementation == "auto":
         half = q.dtype in (jnp.bfloat16, jnp.float16)
-        implementation = {"gpu": "cudnn" if half else "xla", "tpu": "splash"}.get(backend, "xla")
-        implementation = "xla" if mask is not None else implementation
+        implementation = "xla" if mask is not None else resolve_auto(half, backend)
     if implementation == "cudnn":
         out = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation="cudnn")
     elif implementation == "splash":
