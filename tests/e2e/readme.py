@@ -1,5 +1,7 @@
 """The README's shell commands as the e2e tests read them: bash blocks per section, continuations joined,
-placeholders substituted, and the laptop real path (:data:`TINY`) run as written."""
+placeholders substituted, and the laptop real path (:data:`TINY`) run as written. The manual (:func:`manual`) is
+the README plus the sections of docs/ moved out of it (a heading with :data:`MOVED`), whose commands are tested
+as the README's."""
 
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ from tests.e2e import cli
 from tests.helpers import REPO
 
 TINY = "### Try the real path on your laptop"  # the section whose block runs verbatim, in order
+MOVED = "(moved from the README"  # in the heading of a docs/ section holding what the README held before
 PORT = "8000"  # the README's port; a run swaps in a free one (CI runs tests side by side)
 # before the README's lines: each traced command with its start time; a server left by a failure stopped
 PRELUDE = "PS4='+ [$(date +%T)] '\ntrap 'rc=$?; kill $(jobs -p) 2>/dev/null || true; exit $rc' EXIT\n"
@@ -20,6 +23,15 @@ PRELUDE = "PS4='+ [$(date +%T)] '\ntrap 'rc=$?; kill $(jobs -p) 2>/dev/null || t
 
 def text() -> str:
     return (REPO / "README.md").read_text()
+
+
+def manual() -> str:
+    """The README, then each docs/*.md section moved from it (by file name; its heading holds :data:`MOVED`)."""
+    parts = [text()]
+    for doc in sorted((REPO / "docs").glob("*.md")):
+        body = doc.read_text()
+        parts += [section(body, m[0]) for m in re.finditer(rf"^#+ .*{re.escape(MOVED)}.*$", body, re.M)]
+    return "\n".join(parts)
 
 
 def section(readme: str, heading: str) -> str:

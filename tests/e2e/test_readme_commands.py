@@ -1,5 +1,5 @@
-"""Every ``python -m agra_jax...`` command line of the README's bash blocks, run (issue 24 item 7; issue 33
-items 1, 8).
+"""Every ``python -m agra_jax...`` command line of the README's bash blocks, and of the docs/ sections moved from
+it (``readme.manual``), run (issue 24 item 7; issue 33 items 1, 8).
 
 The laptop real path (``readme.TINY``) runs as written, in order, from outside the checkout, ``DIR`` and
 ``WORKDIR`` substituted (and the port: a free one): :func:`test_tiny_real_path`. Every other command runs alone:
@@ -7,7 +7,7 @@ placeholders become the miniature fixtures (``WORKDIR``: the toy-world demo run 
 ``configs/real.py:scale=tiny`` run for the real path; ``DIR``: a fresh directory; ``/weights/...`` and
 ``/data/...``: the layouts tool's directories); ``configs/real.py`` / ``sim.py`` get ``scale=tiny``; the extra
 arguments of :data:`BOUNDED` shrink steps and episodes (a later flag wins). ``serve`` is started, asked once and
-stopped. A README command the table does not know, or a table entry the README lost, fails the test.
+stopped. A manual command the table does not know, or a table entry the manual lost, fails the test.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import pytest
 
 from tests.e2e import cli, readme
 from tests.e2e.readme import substitute
-from tests.helpers import REPO, config_file, once_per_run, rel_err
+from tests.helpers import config_file, once_per_run, rel_err
 
 
 def readme_commands(text: str) -> list[list[str]]:
@@ -104,7 +104,8 @@ BOUNDED: dict[str, Bounded] = {
     "agra_jax.bench data real.py": Bounded("real", (ROBOT_SOURCES, "--config.data.stats_path={stats}", "--iters=2")),
     "agra_jax.bench vae demo.py": Bounded("", ("--iters=1",)),
 }
-COMMANDS = {command_key(argv): argv for argv in readme_commands((REPO / "README.md").read_text())}
+MANUAL = readme.manual()  # the README and the docs/ sections moved from it
+COMMANDS = {command_key(argv): argv for argv in readme_commands(MANUAL)}
 WEIGHTS = {  # README placeholder -> agra_jax.layouts key
     "/weights/Cosmos-Predict2.5-2B/transformer": "cosmos",
     "/weights/Wan2.1-T2V-1.3B-Diffusers/vae": "wan_vae",
@@ -116,11 +117,11 @@ WEIGHTS = {  # README placeholder -> agra_jax.layouts key
 
 
 def test_readme_and_table_list_the_same_commands():
-    """A README command needs a bounded form here; an entry here needs its README command."""
+    """A manual command needs a bounded form here; an entry here needs its command in the manual."""
     assert COMMANDS, "no `python -m agra_jax` command found in the README's bash blocks"
-    assert len(COMMANDS) == len(readme_commands((REPO / "README.md").read_text())), "two README commands share a key"
-    assert sorted(set(COMMANDS) - set(BOUNDED)) == [], "README commands without a bounded form in BOUNDED"
-    assert sorted(set(BOUNDED) - set(COMMANDS)) == [], "BOUNDED entries whose command left the README"
+    assert len(COMMANDS) == len(readme_commands(MANUAL)), "two manual commands share a key"
+    assert sorted(set(COMMANDS) - set(BOUNDED)) == [], "manual commands without a bounded form in BOUNDED"
+    assert sorted(set(BOUNDED) - set(COMMANDS)) == [], "BOUNDED entries whose command left the README and docs/"
 
 
 def bounded_argv(key: str, subs: dict[str, str], fill: dict[str, str]) -> list[str]:
@@ -305,7 +306,7 @@ def test_readme_policy_parity_block(tiny_path, tmp_path):
     """The README's Python block comparing the JAX and the exported PyTorch policy runs as written (WORKDIR: the
     laptop path's last stage; DIR: its ``to-torch`` export, fp32 as the README's line, and a bf16 one) and the
     two agree within what the README states for each dtype."""
-    blocks = re.findall(r"```python\n(.*?)```", readme.text(), re.S)
+    blocks = re.findall(r"```python\n(.*?)```", MANUAL, re.S)
     block = next((b for b in blocks if "load_torch_policy" in b), None)
     assert block, "the README lost its JAX-vs-PyTorch policy block"
     work = tiny_path["workdir"]
