@@ -2,8 +2,10 @@
 
 ``compile_explained(lowered, options, n=12)`` compiles with XLA's dump of the optimised HLO and its buffer
 assignment in a temporary directory (:func:`dump_options`) and returns ``(compiled, top_buffers(...))``. A dump
-is written only by a real compile: an executable from the persistent compilation cache has none (``fresh=True``
-turns the cache off for this one compile; otherwise the buffers say ``{"unavailable": why}``).
+is written only by a real compile: an executable from the persistent compilation cache has none, so a real
+compile also writes its buffers beside the cache (``<cache dir>/agra_buffers/<sha256>.json``, keyed by the
+lowered program's text, the options, the devices and ``n``) and a cache hit reads them back (``"cached": True``);
+without that file, or with ``fresh=True`` (the cache off for this one compile), a hit says ``{"unavailable": why}``.
 ``top_buffers(dir, module="train_step", n=12)`` reads ``*after_optimizations-buffer-assignment.txt``
 and returns the ``n`` largest distinct values of the temporary allocation, each with its HLO instruction,
 shape, bytes and the JAX op that made it (``metadata.op_name`` of the optimised HLO, e.g.
@@ -15,6 +17,8 @@ from __future__ import annotations
 
 import contextlib
 import glob
+import hashlib
+import json
 import os
 import re
 import tempfile
@@ -47,14 +51,42 @@ def _persistent_cache(enabled: bool):
             jax.config.update("jax_enable_compilation_cache", old)
 
 
-def compile_explained(lowered, options: dict | None = None, *, n: int = 12, module: str = "train_step", fresh=True):
-    """``(compiled, buffers)``: ``lowered.compile(options)`` and :func:`top_buffers` of its dump (module doc)."""
+def _sidecar(lowered, options: dict | None, n: int, module: str, target: str) -> str | None:
+    """Where the buffers of this program's compile are kept beside the persistent cache (None: cache off)."""
+    cache_dir = getattr(jax.config, "jax_compilation_cache_dir", None)
+    if not cache_dir or not getattr(jax.config, "jax_enable_compilation_cache", True):
+        return None
+    digest = hashlib.sha256()
+    for part in (lowered.as_text(), repr(sorted((options or {}).items())), jax.__version__, module, str(n), target):
+        digest.update(part.encode())
+    return os.path.join(cache_dir, "agra_buffers", digest.hexdigest() + ".json")
+
+
+def compile_explained(
+    lowered, options: dict | None = None, *, n: int = 12, module: str = "train_step", fresh=False, target: str = ""
+):
+    """``(compiled, buffers)``: ``lowered.compile(options)`` and :func:`top_buffers` of its dump (module doc).
+
+    ``target``: what the program is compiled for beyond its text (a TPU topology's name; default: the visible
+    devices' kind and count), part of the buffers' key: two topologies with the same device count lower to the
+    same program text."""
+    target = target or f"{jax.devices()[0].device_kind} x{jax.device_count()}"
     with tempfile.TemporaryDirectory() as dump, _persistent_cache(not fresh):
+        sidecar = None if fresh else _sidecar(lowered, options, n, module, target)
         compiled = lowered.compile(dict(options or {}, **dump_options(dump)))
-        if not glob.glob(os.path.join(dump, "*after_optimizations-buffer-assignment.txt")):
-            why = "the executable came from the persistent compilation cache (AGRA_JAX_CACHE_DIR=off lists them)"
-            return compiled, {"unavailable": why}
-        return compiled, top_buffers(dump, module, n)
+        if glob.glob(os.path.join(dump, "*after_optimizations-buffer-assignment.txt")):
+            info = top_buffers(dump, module, n)
+            if sidecar:
+                os.makedirs(os.path.dirname(sidecar), exist_ok=True)
+                with open(sidecar + ".tmp", "w") as fh:
+                    json.dump(info, fh)
+                os.replace(sidecar + ".tmp", sidecar)
+            return compiled, info
+        if sidecar and os.path.exists(sidecar):
+            with open(sidecar) as fh:
+                return compiled, dict(json.load(fh), cached=True)
+        why = "the executable came from the persistent compilation cache (AGRA_JAX_CACHE_DIR=off lists them)"
+        return compiled, {"unavailable": why}
 
 
 def _kind(rest: str) -> str:

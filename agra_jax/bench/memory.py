@@ -5,7 +5,8 @@ synthetic inputs, every input a sharded ``jax.ShapeDtypeStruct`` on a mesh over 
 donated) for each ``model.video_remat`` policy, compiles it and reports ``compiled.memory_analysis()``
 (argument / output / aliased / temporary bytes; ``peak_gb = argument + output - alias + temp``) beside the
 analytic budget of :mod:`agra_jax.bench.budget` and, with ``buffers`` > 0, the largest buffers of the compiled
-step from XLA's buffer assignment (:mod:`agra_jax.bench.hlo_buffers`; that compile skips the persistent cache).
+step from XLA's buffer assignment (:mod:`agra_jax.bench.hlo_buffers`; a second compile is served by the persistent
+cache, its buffers read back from beside it: ``buffers["cached"]``).
 Without an accelerator the topology is mocked with fake CPU devices (``--xla_force_host_platform_device_count``,
 set by ``python -m agra_jax.bench memory`` before jax is imported): the SPMD partitioning and buffer assignment
 are XLA's, but XLA:CPU keeps fp32 copies of bf16 values and materialises attention (no cuDNN), so its figures
@@ -131,7 +132,9 @@ def bench_memory(
             if compile:
                 t0 = time.perf_counter()
                 if buffers:
-                    compiled, row["buffers"] = compile_explained(lowered, compile_options, n=buffers)
+                    compiled, row["buffers"] = compile_explained(
+                        lowered, compile_options, n=buffers, target=topology or ""
+                    )
                 else:
                     compiled = lowered.compile(compile_options)
                 row["compile_s"] = time.perf_counter() - t0

@@ -90,6 +90,32 @@ def test_top_buffers_name_the_largest_temporaries():
     assert "jit(f)" in top["op_name"] and info["temp_gb"] >= top["gb"]
 
 
+def test_a_second_compile_is_served_by_the_cache_with_its_buffers(tmp_path, request):
+    """The first compile writes the executable and its buffers; the second is a cache hit (no XLA dump) whose
+    buffers are read back from beside the cache; another target (topology) does not share them."""
+    from agra_jax.compile_cache import enable_compilation_cache
+
+    def f(x):
+        return jnp.cos(jnp.sin(x[:, None] * x[None, :])) @ x
+
+    from jax._src import compilation_cache
+
+    saved = {
+        k: getattr(jax.config, k) for k in ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")
+    }
+    enable_compilation_cache(str(tmp_path / "xla"), min_compile_time_s=0)  # a cold cache of its own
+    compilation_cache.reset_cache()
+    request.addfinalizer(lambda: ([jax.config.update(k, v) for k, v in saved.items()], compilation_cache.reset_cache()))
+    lowered = jax.jit(f).lower(jax.ShapeDtypeStruct((384,), jnp.float32))
+    _, first = compile_explained(lowered, FAST_COMPILE, n=2, module="jit_f", target="test-a")
+    assert "cached" not in first and first["top"][0]["shape"] == "f32[384,384]"
+    assert list((tmp_path / "xla" / "agra_buffers").glob("*.json"))
+    _, second = compile_explained(lowered, FAST_COMPILE, n=2, module="jit_f", target="test-a")
+    assert second.pop("cached") is True and second == first
+    _, other = compile_explained(lowered, FAST_COMPILE, n=2, module="jit_f", target="test-b")
+    assert "unavailable" in other  # an executable from the cache, but no buffers recorded for this target
+
+
 def test_bridge_keeps_the_batch_sharded():
     """Folding the taps into the batch source-major interleaved the batch shards, and XLA replicated the bridge on
     every device (the real config's step, fsdp 8, CPU AOT: 1,850 of its 1,857 GB were temporaries, 280 GB after
