@@ -298,7 +298,8 @@ def test_serve_command(places, real_workdir):
         proc.wait(timeout=60)
 
 
-# The bounds the README's export section states (measured 1.2-3.5e-6 and 0.9-4.0e-3 over 3 seeds, 2026-12-22).
+# The bounds the README's export section states (docs/performance.md: measured 1.2-3.5e-6 and 0.9-4.0e-3 over 3
+# seeds, 2026-12-22).
 PARITY = {"float32": 1e-5, "bfloat16": 1e-2}
 
 
