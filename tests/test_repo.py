@@ -1,5 +1,6 @@
 """The README's two commands and CI agree: CI runs exactly the README's test command in its lane, fails on
-pytest's exit code 5, and the README's demo command names a config that exists."""
+pytest's exit code 5, and the README's demo command names a config that exists; the README stays a manual
+(within 15 KB)."""
 
 from __future__ import annotations
 
@@ -38,3 +39,11 @@ def test_readme_starts_with_install_and_demo():
     demo = re.match(r"python -m agra_jax\.train --config=(\S+) --workdir=\S+$", lines[1])
     assert demo, lines[1]
     assert os.path.isfile(os.path.join(REPO, demo.group(1)))
+
+
+README_LIMIT = 15 * 1024  # bytes: the README is the manual; results, benchmarks and records go to docs/
+
+
+def test_readme_is_a_manual_within_15_kb():
+    size = os.path.getsize(os.path.join(REPO, "README.md"))
+    assert size <= README_LIMIT, f"README.md is {size} bytes, over {README_LIMIT}: move details and results to docs/"
