@@ -89,11 +89,21 @@ class ClosedLoopPolicy:
 
 
 def evaluate(
-    checkpoint: str, splits, episodes: int, out_dir: str, *, seed: int = 1000, execute: int = 8, horizon: int = 60
+    checkpoint: str,
+    splits,
+    episodes: int,
+    out_dir: str,
+    *,
+    seed: int = 1000,
+    execute: int = 8,
+    horizon: int = 60,
+    policy=None,
 ) -> dict:
     """Closed-loop success per split and :func:`image_reliance` on the same scenes; writes ``eval.json``
-    and one PNG grid per split into ``out_dir``."""
-    policy = load_policy(checkpoint)
+    and one PNG grid per split into ``out_dir``. ``policy``: one already built for ``checkpoint`` (any object
+    with :class:`agra_jax.policy.Policy`'s sampling interface, e.g. the pixel baseline's); default
+    ``load_policy(checkpoint)``."""
+    policy = load_policy(checkpoint) if policy is None else policy
     h, w = policy.image_size
     os.makedirs(out_dir, exist_ok=True)
     report = {"checkpoint": checkpoint, "episodes": episodes, "seed": seed, "execute": execute, "splits": {}}
