@@ -85,8 +85,14 @@ def base_config() -> ml_collections.ConfigDict:
     c.model.video_remat = "save_attn"
     c.model.video_scan_unroll = 1  # layers per scan iteration (num_layers unrolls fully: small models on CPU)
     c.model.head_dtype = "bfloat16"
-    c.model.head_remat = "none"
+    # the bridge and action DiT keep their matmul outputs and recompute the elementwise rest (GELU, norms): with
+    # "none" the bridge's GELU kept ~8 copies of its 8,192-wide MLP and the real joint step needed 110.6 GB per
+    # v5p-64 chip; with "dots_no_batch" 60.7 GB (batch 256, libtpu AOT, 2026-12-22, docs/performance.md)
+    c.model.head_remat = "dots_no_batch"
     c.model.attention_impl = "auto"
+    # samples per device per call of the frozen VAE and target encoders, under lax.map (0: the whole per-device
+    # batch in one call); the pod recipes set 1 (agra_jax.training.microbatch)
+    c.model.frozen_encoder_batch = 0
     c.model.qk_norm_eps = 1e-6  # NVIDIA original; diffusers uses 1e-5
     c.model.action_horizon = 48
     c.model.max_state_dim = 64
