@@ -26,7 +26,7 @@ from agra_jax.bench.budget import format_budget, memory_budget, tree_bytes
 from agra_jax.bench.collectives import collectives as collectives_of
 from agra_jax.bench.collectives import format_collectives, summarize, time_bounds
 from agra_jax.bench.hlo_buffers import compile_explained, format_buffers
-from agra_jax.bench.topology import hbm_gb, ici_gb_s, peak_tflops, topology_devices
+from agra_jax.bench.topology import hbm_gb, ici_gb_s, libtpu_compile_report, peak_tflops, topology_devices
 from agra_jax.bench.train import StepSetup, memory_figures
 from agra_jax.config.errors import ConfigError
 from agra_jax.models.layers import resolve_auto
@@ -130,7 +130,7 @@ def bench_memory(
             row["state_gb"] = tree_bytes(setup.abstract_state) / 1e9
             row["budget"] = budget
             if compile:
-                t0 = time.perf_counter()
+                t0, started = time.perf_counter(), time.time()
                 if buffers:
                     compiled, row["buffers"] = compile_explained(
                         lowered, compile_options, n=buffers, target=topology or ""
@@ -140,6 +140,8 @@ def bench_memory(
                 row["compile_s"] = time.perf_counter() - t0
                 row.update(memory_figures(compiled))
                 row["fits"] = row["peak_gb"] <= hbm
+                if topology:
+                    row["libtpu"] = libtpu_compile_report(since=started)
                 if collectives and topology:
                     row["collectives"] = collective_report(compiled, setup, topology)
             rows.append(row)
@@ -185,6 +187,13 @@ def format_memory(rows: list[dict]) -> str:
     for r in rows:
         out += ["", f"## video remat {r['remat']}, head remat {r['head_remat']}: analytic budget"]
         out.append(format_budget(r["budget"], r.get("peak_gb")))
+        if r.get("libtpu"):
+            stages = ", ".join(f"{k} {v:.0f} s" for k, v in r["libtpu"]["stages_s"].items())
+            hbm = r["libtpu"].get("hbm_total_gb")
+            out += [
+                "",
+                f"libtpu: {stages}" + (f"; total HBM >= {hbm:.1f} GB per chip (its own account)" if hbm else ""),
+            ]
         if "buffers" in r:
             out += ["", format_buffers(r["buffers"])]
         if "collectives" in r:

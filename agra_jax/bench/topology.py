@@ -11,8 +11,10 @@ names count TensorCores on v5p and v4 (two per chip), chips on v6e: v5p-8 = ``v5
 
 from __future__ import annotations
 
+import glob
 import importlib.util
 import os
+import re
 
 import numpy as np
 
@@ -92,3 +94,37 @@ def _devices(name: str) -> list:
         return list(topologies.get_topology_desc(platform="tpu", topology_name=name).devices)
     except Exception as err:  # libtpu's own error for an unknown shape (a RuntimeError / XlaRuntimeError)
         raise ConfigError(f"--topology={name!r}: libtpu does not know this topology ({err})") from err
+
+
+_DURATION = re.compile(r"(\w+) stage duration: ((?:\d+h)?(?:\d+m)?[\d.]+s)")
+_HBM_TOTAL = re.compile(r"Total hbm usage >= ([\d.]+)([KMGT])")
+_UNITS = {"K": 1e3, "M": 1e6, "G": 1e9, "T": 1e12}
+
+
+def _seconds(text: str) -> float:
+    total = 0.0
+    for value, unit in re.findall(r"([\d.]+)([hms])", text):
+        total += float(value) * {"h": 3600.0, "m": 60.0, "s": 1.0}[unit]
+    return total
+
+
+def libtpu_compile_report(log_dir: str | None = None, pid: int | None = None, since: float = 0.0) -> dict:
+    """What libtpu's own log says of this process's last compile: ``{"stages_s": {"HLO_PASSES": s,
+    "BACKEND_PASSES": s, "CODE_GENERATION": s, "END_TO_END": s}, "hbm_total_gb": GB}`` (``Total hbm usage >=``:
+    program + arguments + reserved, its lower bound on a chip's HBM), ``{}`` without a log. libtpu writes
+    ``tpu_driver.*.log.INFO.*.<pid>`` under ``--log_dir`` (``/tmp/tpu_logs`` by default); a log last written
+    before ``since`` (a Unix time: the compile was served from the persistent cache) gives ``{}``."""
+    log_dir = log_dir or os.environ.get("TPU_LOG_DIR", "/tmp/tpu_logs")
+    logs = sorted(glob.glob(os.path.join(log_dir, f"*.log.INFO.*.{pid or os.getpid()}")), key=os.path.getmtime)
+    if not logs or os.path.getmtime(logs[-1]) < since:
+        return {}
+    with open(logs[-1], errors="replace") as fh:
+        text = fh.read()
+    start = text.rfind("running hlo passes for")  # the last compile's lines only
+    text = text[start:] if start >= 0 else text
+    report: dict = {"stages_s": {stage: _seconds(value) for stage, value in _DURATION.findall(text)}}
+    hbm = _HBM_TOTAL.findall(text)
+    if hbm:
+        value, unit = hbm[-1]
+        report["hbm_total_gb"] = float(value) * _UNITS[unit] / 1e9
+    return report
