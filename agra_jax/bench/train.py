@@ -132,6 +132,9 @@ def memory_figures(compiled) -> dict[str, float] | None:
         "temp_gb": mem.temp_size_in_bytes / 1e9,
     }
     gb["peak_gb"] = gb["argument_gb"] + gb["output_gb"] - gb["alias_gb"] + gb["temp_gb"]
+    peak = getattr(mem, "peak_memory_in_bytes", 0)  # the compiler's own peak, where the backend reports one
+    if peak:
+        gb["compiler_peak_gb"] = peak / 1e9
     return gb
 
 
