@@ -14,8 +14,11 @@ abstract arrays carrying shardings, so a checkpoint restores onto any mesh.
 
 Faults (docs/reliability.md): a step whose items fail to read or whose checksums differ is moved aside as
 ``<step>.corrupt`` and the run resumes from the newest intact one (:meth:`Checkpointer.restore_intact`);
-``train.resume_step=N`` moves newer steps aside as ``<step>.superseded``; nothing is deleted. Before each save
-the free space is compared with one checkpoint's size; a full disk stops the run with :class:`DiskFullError`.
+``train.resume_step=N`` moves newer steps aside as ``<step>.superseded``; nothing is deleted. Several processes:
+each reads and checks what it holds, in itself (no orbax barrier a failed read could leave the others waiting
+in), then all agree on the verdict (the first process that found a fault names it) and process 0 alone renames.
+Before each save the free space is compared with one checkpoint's size; a full disk stops the run with
+:class:`DiskFullError`.
 
 Replicated arrays: orbax splits each one's write across its replicas ("replica-parallel"), which
 compiles slicing programs per array on the first save (~60 ms each on CPU: a 25 s stall for the tiny
@@ -53,7 +56,6 @@ REPLICA_PARALLEL_MIN_SLICE_BYTES = 1 << 20
 # The ``stats`` item's format: the policy assets (vocabulary, shapes, per-embodiment normalisation).
 ASSETS_FORMAT = "agra_jax.policy_assets/1"
 TMP_SUFFIX = ".orbax-checkpoint-tmp"  # orbax's name for a step directory not yet committed
-ARRAY_ITEMS = ("state", "params")  # the items checksummed per shard
 
 
 class CorruptCheckpointError(FaultError):
@@ -260,9 +262,11 @@ class Checkpointer:
     # ------------------------------------------------------------------ restore
     def restore(self, step: int | None, abstract_state: Any, *, data_iterator: Any = None) -> tuple[Any, dict]:
         """Restore ``state`` onto the shardings of ``abstract_state`` (restores the iterator in place), reading and
-        verifying every item; raises :class:`CorruptCheckpointError` naming the item and file that fail."""
-        import grain  # heavy: only when a data iterator is checkpointed
+        verifying every item; raises :class:`CorruptCheckpointError` naming the item and file that fail.
 
+        Every read is local to this process (no barrier with the others, unlike orbax's manager restore), so a read
+        that fails on one process only (its data-iterator file, a shard only it checks) leaves no other waiting
+        in a barrier: :meth:`restore_intact` then agrees on the verdict."""
         step = self.latest_step() if step is None else step
         if step is None:
             raise FileNotFoundError(f"no complete checkpoint in {self.directory}")
@@ -270,32 +274,34 @@ class Checkpointer:
         recorded = self._read_checksums(step_dir)
         # the params item is saved from the EMA when there is one (a state without params: not read)
         params_like = getattr(abstract_state, "ema_params", None) or getattr(abstract_state, "params", None)
+        handler = _local_handler()
         restored = {}
-        for item, args in (
-            ("config", ocp.args.JsonRestore()),
-            ("stats", ocp.args.JsonRestore()),
-            ("state", ocp.args.StandardRestore(abstract_state)),
-            ("params", ocp.args.StandardRestore(params_like)),
-        ):
-            if (item == "stats" and not self._has_item(step, item)) or (item == "params" and params_like is None):
+        for item in ("config", "stats"):
+            if item == "stats" and not self._has_item(step, item):
+                continue
+            with _read_fault(step_dir, item), open(os.path.join(step_dir, item, "metadata")) as fh:
+                restored[item] = json.load(fh)
+        for item, target in (("state", abstract_state), ("params", params_like)):
+            if target is None:
                 continue
             with _read_fault(step_dir, item):
-                restored[item] = self.manager.restore(step, args=ocp.args.Composite(**{item: args}))[item]
-                if item in ARRAY_ITEMS:
-                    self._verify(restored[item], recorded, step_dir, item)
-            if item == "params":
-                del restored[item]  # read to check it; training resumes from ``state``
+                tree = handler.restore(epath.Path(step_dir) / item, args=ocp.args.StandardRestore(target))
+                self._verify(tree, recorded, step_dir, item)
+            if item == "state":
+                restored[item] = tree  # params: read to check it; training resumes from ``state``
         if data_iterator is not None and self._has_item(step, "data"):
             with _read_fault(step_dir, "data"):
-                self._restore_iterator(step, data_iterator, grain)
+                self._restore_iterator(step, data_iterator)
         return restored["state"], dict(restored["config"])
 
-    def _restore_iterator(self, step: int, data_iterator: Any, grain) -> None:
+    def _restore_iterator(self, step: int, data_iterator: Any) -> None:
+        import grain  # heavy: only when a data iterator is checkpointed
+
         data_dir = os.path.join(self.step_dir(step), "data")
         moved = iterator_state_from_other_count(data_dir, jax.process_index(), jax.process_count())
-        if moved is None:
-            args = ocp.args.Composite(data=grain.checkpoint.CheckpointRestore(data_iterator))
-            self.manager.restore(step, args=args)
+        if moved is None:  # this process count's own file: grain's handler reads it (in this process only)
+            args = grain.checkpoint.CheckpointRestore(data_iterator)
+            grain.checkpoint.CheckpointHandler().restore(epath.Path(data_dir), args=args)
             return
         # as grain's handler does: dict state for its iterators, bytes for wrappers
         native = isinstance(data_iterator, grain.DatasetIterator)
@@ -370,6 +376,7 @@ class Checkpointer:
         n = 2
         while os.path.exists(target):
             target, n = f"{self.step_dir(step)}.{reason}.{n}", n + 1
+        barrier(f"checkpoint {step} to set aside")  # every process has named the target before process 0 renames
         if jax.process_index() == 0:
             os.rename(self.step_dir(step), target)
         barrier(f"checkpoint {step} set aside")
@@ -387,6 +394,16 @@ class Checkpointer:
             self._finish_save()
         finally:
             self.manager.close()
+
+
+def _local_handler() -> ocp.StandardCheckpointHandler:
+    """An array item's reader in this process only (orbax's active processes: this one; no barrier). The item's
+    handler, not a StandardCheckpointer: that one looks for a step-level _CHECKPOINT_METADATA inside the item
+    directory (the manager writes it one level up) and logs a warning for every read."""
+    this_process = ocp.options.MultiprocessingOptions(
+        primary_host=jax.process_index(), active_processes={jax.process_index()}
+    )
+    return ocp.StandardCheckpointHandler(multiprocessing_options=this_process)
 
 
 @contextlib.contextmanager
@@ -411,12 +428,7 @@ def restore_params(checkpoint_dir: str, abstract_params: Any | None = None) -> t
     checkpoint_dir = os.path.abspath(checkpoint_dir)
     if not os.path.isdir(os.path.join(checkpoint_dir, "params")):
         raise FileNotFoundError(f"{checkpoint_dir} is not a checkpoint step directory (no 'params' item)")
-    this_process = ocp.options.MultiprocessingOptions(
-        primary_host=jax.process_index(), active_processes={jax.process_index()}
-    )
-    # The item's handler, not a StandardCheckpointer: that one looks for a step-level _CHECKPOINT_METADATA inside
-    # the item directory (the manager writes it one level up) and logs a warning for every read.
-    handler = ocp.StandardCheckpointHandler(multiprocessing_options=this_process)
+    handler = _local_handler()
     item_dir = epath.Path(checkpoint_dir) / "params"
     recorded = Checkpointer._read_checksums(checkpoint_dir)
     with _read_fault(checkpoint_dir, "params"):

@@ -9,6 +9,7 @@ import argparse
 import glob
 import os
 import signal
+import sys
 import threading
 import time
 
@@ -18,6 +19,7 @@ from orbax.checkpoint._src.path import async_path
 
 
 def _die() -> None:
+    print(f"fault_run: SIGKILL to process {jax.process_index()} at {time.time():.3f}", file=sys.stderr, flush=True)
     os.kill(os.getpid(), signal.SIGKILL)
 
 
