@@ -184,11 +184,12 @@ def memory_budget(
     vae = task.vae_cfg
     frames = int(config.data.num_frames)
     px_h, px_w = config.data.image_size
-    vae_bytes = 4 * b * frames * px_h * px_w * vae.base_dim * _itemsize(vae.dtype)
+    # the norms' fp32 copies of the first stage's activations: four live in libtpu's buffer assignment
+    vae_bytes = 4 * b * frames * px_h * px_w * vae.base_dim * 4
     add(
         "VAE encoder activations",
         vae_bytes,
-        f"~4 live x {b} x {frames} x {px_h}x{px_w} x {vae.base_dim} ch",
+        f"~4 fp32 norm copies x {b} x {frames} x {px_h}x{px_w} x {vae.base_dim} ch",
         "transient",
     )
     enc = task.target.encoder if task.target is not None else None

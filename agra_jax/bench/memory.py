@@ -3,7 +3,7 @@
 ``bench_memory(config, remat=...)`` builds the step of :class:`agra_jax.bench.train.StepSetup` (the task on
 synthetic inputs, every input a sharded ``jax.ShapeDtypeStruct`` on a mesh over the visible devices, the state
 donated) for each ``model.video_remat`` policy, compiles it and reports ``compiled.memory_analysis()``
-(argument / output / aliased / temporary bytes; ``peak_gb = argument + output - alias + temp``) beside the
+(argument / output / aliased / temporary bytes and the peak, :func:`~agra_jax.bench.train.memory_figures`) beside the
 analytic budget of :mod:`agra_jax.bench.budget` and, with ``buffers`` > 0, the largest buffers of the compiled
 step from XLA's buffer assignment (:mod:`agra_jax.bench.hlo_buffers`; a second compile is served by the persistent
 cache, its buffers read back from beside it: ``buffers["cached"]``).

@@ -121,7 +121,12 @@ def _quiet(logger: str):
 
 
 def memory_figures(compiled) -> dict[str, float] | None:
-    """Per-device GB of a compiled step: argument, output, alias (donated), temp, and their peak sum."""
+    """Per-device GB of a compiled step: argument, output, alias (donated), temp, and the peak.
+
+    ``peak_gb``: the compiler's own peak (``peak_memory_in_bytes``) where the backend reports one (libtpu does: on
+    the real joint step for v5p-64 38.9 GB, which its log's "Total hbm usage" confirms, 38.4 GB), else
+    ``sum_gb = argument + output - alias + temp``, which bounds it from above (60.7 GB there: libtpu's
+    ``temp_size`` is not the live peak)."""
     mem = compiled.memory_analysis()
     if mem is None:
         return None
@@ -131,10 +136,10 @@ def memory_figures(compiled) -> dict[str, float] | None:
         "alias_gb": mem.alias_size_in_bytes / 1e9,
         "temp_gb": mem.temp_size_in_bytes / 1e9,
     }
-    gb["peak_gb"] = gb["argument_gb"] + gb["output_gb"] - gb["alias_gb"] + gb["temp_gb"]
-    peak = getattr(mem, "peak_memory_in_bytes", 0)  # the compiler's own peak, where the backend reports one
-    if peak:
-        gb["compiler_peak_gb"] = peak / 1e9
+    gb["sum_gb"] = gb["argument_gb"] + gb["output_gb"] - gb["alias_gb"] + gb["temp_gb"]
+    peak = getattr(mem, "peak_memory_in_bytes", 0)
+    gb["peak_gb"] = peak / 1e9 if peak else gb["sum_gb"]
+    gb["peak_source"] = "compiler" if peak else "sum"
     return gb
 
 

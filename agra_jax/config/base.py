@@ -90,9 +90,6 @@ def base_config() -> ml_collections.ConfigDict:
     # v5p-64 chip; with "dots_no_batch" 60.7 GB (batch 256, libtpu AOT, 2026-12-22, docs/performance.md)
     c.model.head_remat = "dots_no_batch"
     c.model.attention_impl = "auto"
-    # samples per device per call of the frozen VAE and target encoders, under lax.map (0: the whole per-device
-    # batch in one call); the pod recipes set 1 (agra_jax.training.microbatch)
-    c.model.frozen_encoder_batch = 0
     c.model.qk_norm_eps = 1e-6  # NVIDIA original; diffusers uses 1e-5
     c.model.action_horizon = 48
     c.model.max_state_dim = 64

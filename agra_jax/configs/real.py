@@ -27,7 +27,6 @@ def get_config(arg: str | None = None):
         raise ValueError(f"configs/real.py stage={c.train.stage!r}: use one of {sorted(STAGE_STEPS)}")
     c.train.num_steps = STAGE_STEPS[c.train.stage]
     c.mesh.fsdp = 8
-    c.model.frozen_encoder_batch = 1  # the VAE and DINOv2 one sample per chip at a time (training/microbatch.py)
     scale = args.get("scale", "full")
     if scale == "tiny":
         miniature(c, TINY_STAGE_STEPS[c.train.stage])

@@ -32,7 +32,6 @@ def get_config(arg: str | None = None):
     if c.train.stage == "video_only":  # the short pure-video adaptation before the joint stage (~4-5k steps)
         c.train.num_steps = 5_000
     c.mesh.fsdp = 8
-    c.model.frozen_encoder_batch = 1  # the VAE and DINOv2 one sample per chip at a time (training/microbatch.py)
     scale = args.get("scale", "full")
     if scale == "tiny":
         miniature(c, TINY_STEPS[regime])

@@ -28,7 +28,6 @@ from agra_jax.training.fingerprints import run_fingerprints
 from agra_jax.training.frozen import init_frozen, load_initial_params
 from agra_jax.training.inputs import check_inputs
 from agra_jax.training.metrics import parse_loggers
-from agra_jax.training.microbatch import map_per_device
 from agra_jax.training.optim import trainable_groups
 from agra_jax.training.targets import TargetSpec
 
@@ -151,21 +150,13 @@ class WAMTask:
         video = batch["video"]
         pixels = vae_lib.pixels_to_unit(video)
         vae = vae_lib.WanVAE(self.vae_cfg)
-        chunk = int(self.config.model.frozen_encoder_batch)
-
-        def encode(x):
-            return vae.apply({"params": frozen["vae"]}, x, method="encode")
-
-        def encode_chunked(x):
-            return vae_lib.normalize(map_per_device(encode, x, chunk, "model.frozen_encoder_batch"))
-
         if "video" in self.loss_cfg.pass_taps():
-            latents = encode_chunked(pixels)
+            latents = vae_lib.normalize(vae.apply({"params": frozen["vae"]}, pixels, method="encode"))
         else:  # only the condition frames are read (the future ones are noise): the causal VAE's first
             # latent frames depend only on their own pixel frames; zeros stand in for the future ones.
             c = self.loss_cfg.num_condition_frames
             n_pixels = self.vae_cfg.video_shape((1, c, 1, 1, self.vae_cfg.z_dim))[1]
-            cond = encode_chunked(pixels[:, :n_pixels])
+            cond = vae_lib.normalize(vae.apply({"params": frozen["vae"]}, pixels[:, :n_pixels], method="encode"))
             future = (cond.shape[0], self.latent_grid[0] - c, *cond.shape[2:])
             latents = jnp.concatenate([cond, jnp.zeros(future, cond.dtype)], axis=1)
         inputs = {
@@ -185,11 +176,8 @@ class WAMTask:
                 )
             else:
                 encoder = self.target.module()
-                inputs["agra_target"] = map_per_device(
-                    lambda v: build_agra_targets(encoder, {"params": frozen["target"]}, v, token_grid=grid),
-                    video,
-                    chunk,
-                    "model.frozen_encoder_batch",
+                inputs["agra_target"] = build_agra_targets(
+                    encoder, {"params": frozen["target"]}, video, token_grid=grid
                 )
         return inputs
 

@@ -266,7 +266,8 @@ def test_fit_command(tmp_path):
     assert row["mesh"] == {"data": 1, "fsdp": 4, "tensor": 1, "context": 1}  # the tiny recipe's fsdp=-1
     assert row["per_device_batch"] == 1 and row["remat"] == "save_attn"  # the config's own batch and policy
     assert 0 < row["peak_gb"] <= row["hbm_gb"] and row["fits"] is True
-    assert row["peak_gb"] == pytest.approx(row["argument_gb"] + row["output_gb"] - row["alias_gb"] + row["temp_gb"])
+    assert row["sum_gb"] == pytest.approx(row["argument_gb"] + row["output_gb"] - row["alias_gb"] + row["temp_gb"])
+    assert row["peak_source"] == "compiler" and 0 < row["peak_gb"] <= row["sum_gb"]  # libtpu reports its peak
     assert row["buffers"]["top"] and "train_step" in row["buffers"]["top"][0]["op_name"]  # the TPU's assignment
     if not row["buffers"].get("cached"):  # a real compile (not the persistent cache's): libtpu's own account
         stages = row["libtpu"]["stages_s"]
