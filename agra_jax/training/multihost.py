@@ -65,7 +65,8 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
     coordinator = coordinator or os.environ.get("AGRA_COORDINATOR") or None
     num_processes = num_processes if num_processes is not None else _env_int("AGRA_NUM_PROCESSES")
     process_id = process_id if process_id is not None else _env_int("AGRA_PROCESS_ID")
-    if os.environ.get("JAX_PLATFORMS", "") == "cpu" or not _has_accelerator_env():
+    gloo = os.environ.get("JAX_PLATFORMS", "") == "cpu" or not _has_accelerator_env()
+    if gloo:
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
     if coordinator:
         if num_processes is None or process_id is None:
@@ -77,13 +78,22 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
                 coordinator, num_processes=num_processes, process_id=process_id, **_heartbeat_kwargs()
             )
             _orbax_uses_coordination_barriers()
+            _no_cached_gloo_programs(gloo)
             return True
         return False
     if _in_cluster():
         jax.distributed.initialize(**_heartbeat_kwargs())
         _orbax_uses_coordination_barriers()
+        _no_cached_gloo_programs(gloo)
         return True
     return False
+
+
+def _no_cached_gloo_programs(gloo: bool) -> None:
+    """From jax 0.11 on (seen on 0.12.1; 0.10.2 is fine) a multi-process CPU program loaded from the persistent
+    compilation cache hangs in its first gloo collective: such a job compiles afresh instead."""
+    if gloo and jax.__version_info__ >= (0, 11):
+        jax.config.update("jax_enable_compilation_cache", False)
 
 
 def _heartbeat_kwargs() -> dict[str, int]:
