@@ -27,9 +27,10 @@ def test_ci_runs_the_readme_test_command():
     ci = _read(".ci", "run")
     assert re.search(rf"^\s*{re.escape(test_cmd)}$", ci, re.M), f".ci/run does not run {test_cmd!r}"
     assert re.search(r'"\$status" -eq 5', ci) and "exit 1" in ci, ".ci/run must fail on pytest exit code 5"
-    # the Python 3.11 lane installs the test extra with libtpu
+    # both lanes run; the Python 3.11 lane installs libtpu, the 3.12 (newest) lerobot, and runs the whole suite
     assert 'lane py311 "$PYTHON311" -- -e ".[test,tpu-aot]"' in ci
-    assert "for name in py311; do" in ci
+    assert 'lane py312 "$PYTHON312" -- -e ".[test]" "${LEROBOT[@]}"' in ci
+    assert "for name in py311 py312; do" in ci
 
 
 def test_readme_starts_with_install_and_demo():
