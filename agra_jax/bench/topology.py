@@ -111,7 +111,8 @@ def _seconds(text: str) -> float:
 def libtpu_compile_report(log_dir: str | None = None, pid: int | None = None, since: float = 0.0) -> dict:
     """What libtpu's own log says of this process's last compile: ``{"stages_s": {"HLO_PASSES": s,
     "BACKEND_PASSES": s, "CODE_GENERATION": s, "END_TO_END": s}, "hbm_total_gb": GB}`` (``Total hbm usage >=``:
-    program + arguments + reserved, its lower bound on a chip's HBM), ``{}`` without a log. libtpu writes
+    program + arguments + reserved, its lower bound on a chip's HBM), ``{}`` without a log. libtpu buffers its
+    INFO log, so the last lines (``END_TO_END`` first) may not be written yet when the compile returns. It writes
     ``tpu_driver.*.log.INFO.*.<pid>`` under ``--log_dir`` (``/tmp/tpu_logs`` by default); a log last written
     before ``since`` (a Unix time: the compile was served from the persistent cache) gives ``{}``."""
     log_dir = log_dir or os.environ.get("TPU_LOG_DIR", "/tmp/tpu_logs")
