@@ -1,9 +1,11 @@
 """Checkpoint faults under two processes (``launch/local.sh 2 1``, data-parallel, the tiny preset, 3 steps,
 a checkpoint every step), each followed by the same ``python -m agra_jax.train`` command on the same workdir:
 
-* SIGKILL of process 1 while the asynchronous save of step 2 writes its arrays: process 0 ends on its own (its
-  next step's all-reduce meets the dead peer), step 2 never commits, and the rerun removes the partial step,
-  resumes from step 1 and ends with the losses of an uninterrupted two-process run;
+* SIGKILL of process 1 inside the asynchronous save of step 2, as it starts serializing its arrays (process 0
+  writes its own meanwhile; in data parallel process 1 owns no replica-0 shard, so a kill once array files are on
+  disk can come after process 1 has reached orbax's commit barrier, and step 2 commits: seen 2026-12-22): process 0
+  ends on its own (the dead peer, in its next step's collective or barrier), step 2 never commits, and the rerun
+  removes the partial step, resumes from step 1 and ends with the losses of an uninterrupted two-process run;
 * corrupt bytes that only one process reads: process 1's data-iterator file in step 3, a CRC32 of step 2 that
   only process 0 checks (it holds every replica-0 shard): both processes agree on each verdict, process 0 alone
   renames each to ``<step>.corrupt``, and the run resumes from step 1 with the uninterrupted losses.
@@ -116,7 +118,7 @@ def two_process_reference(tmp_path_factory) -> str:
 def test_one_of_two_processes_killed_mid_save(two_process_reference, tmp_path):
     work = copy_run(two_process_reference, str(tmp_path / "w"), steps=(1,))
     root = os.path.join(work, "checkpoints")
-    code, text, killed_s = _local(work, "killed", kill="mid_arrays:1:2", heartbeat_s=60)
+    code, text, killed_s = _local(work, "killed", kill="first_array:1:2", heartbeat_s=60)
     end = time.time()
     died = re.search(r"fault_run: SIGKILL to process 1 at ([\d.]+)", text)
     assert code == 128 + signal.SIGKILL and died, text[-6000:]  # local.sh: the first failure's code
