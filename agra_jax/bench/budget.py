@@ -138,20 +138,29 @@ def memory_budget(
 
     video_policy = video_remat or config.model.video_remat
     head_policy = head_remat or config.model.head_remat
+    # a frozen video DiT (head_finetune, freeze_backbone) runs forward only: no residuals, no cotangents
+    video_trained = bool(task.groups["video"])
     per_layer = video_residuals_per_layer(video_policy, n, d, mlp, text_len, heads, a, attention)
     add(
         f"video DiT residuals ({video_policy})",
-        b * passes * layers * per_layer,
-        f"{b} x {passes} passes x {layers} layers x {per_layer / 1e6:.1f} MB (N={n}, D={d})",
+        b * passes * layers * per_layer if video_trained else 0.0,
+        f"{b} x {passes} passes x {layers} layers x {per_layer / 1e6:.1f} MB (N={n}, D={d})"
+        if video_trained
+        else "none: the video DiT is not trained in this stage",
     )
     n_taps = len(set().union(*taps.values())) if taps else 0
+    sides = 2 if video_trained else 1
     add(
-        "tap buffer + cotangent",
-        2 * (n_taps + 1) * b * passes * n * d * a,
-        f"({n_taps} taps + 1) x {b} x {passes} passes x N x D, forward and backward",
+        "tap buffer + cotangent" if video_trained else "tap buffer",
+        sides * (n_taps + 1) * b * passes * n * d * a,
+        f"({n_taps} taps + 1) x {b} x {passes} passes x N x D" + (", forward and backward" if video_trained else ""),
     )
     text_rows = b * passes * text_len * text_w
-    add("text rows (saved for the projection's gradient)", text_rows * a, f"{b} x {passes} x {text_len} x {text_w}")
+    add(
+        "text rows (saved for the projection's gradient)",
+        text_rows * a if video_trained else 0.0,
+        f"{b} x {passes} x {text_len} x {text_w}",
+    )
     if task.loss_cfg.lambda_action > 0:
         sources = len(cfg.bridge_sources)
         per = bridge_residuals_per_layer(head_policy, n, br.width, br.num_heads, br.width * br.ff_mult, ah, attention)
@@ -183,6 +192,9 @@ def memory_budget(
             )
     vae = task.vae_cfg
     frames = int(config.data.num_frames)
+    if "video" not in taps:  # only the condition frames are encoded (``WAMTask.model_inputs``)
+        c = task.loss_cfg.num_condition_frames
+        frames = vae.video_shape((1, c, 1, 1, vae.z_dim))[1]
     px_h, px_w = config.data.image_size
     # the norms' fp32 copies of the first stage's activations: four live in libtpu's buffer assignment
     vae_bytes = 4 * b * frames * px_h * px_w * vae.base_dim * 4
