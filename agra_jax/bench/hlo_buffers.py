@@ -4,8 +4,9 @@
 assignment in a temporary directory (:func:`dump_options`) and returns ``(compiled, top_buffers(...))``. A dump
 is written only by a real compile: an executable from the persistent compilation cache has none, so a real
 compile also writes its buffers beside the cache (``<cache dir>/agra_buffers/<sha256>.json``, keyed by the
-lowered program's text, the options, the devices and ``n``) and a cache hit reads them back (``"cached": True``);
-without that file, or with ``fresh=True`` (the cache off for this one compile), a hit says ``{"unavailable": why}``.
+lowered program's text, the options, the compile target (topology or devices) and ``n``) and a cache hit reads
+them back (``"cached": True``); without that file, or with ``fresh=True`` (the cache off for this one compile), a
+hit says ``{"unavailable": why}``.
 ``top_buffers(dir, module="train_step", n=12)`` reads ``*after_optimizations-buffer-assignment.txt``
 and returns the ``n`` largest distinct values of the temporary allocation, each with its HLO instruction,
 shape, bytes and the JAX op that made it (``metadata.op_name`` of the optimised HLO, e.g.
